@@ -1,0 +1,480 @@
+"""Run configuration: frozen dataclasses loaded from one TOML file.
+
+Every stage (plan, fetch, extract, align) reads the same :class:`RunConfig`; CLI flags only override it.
+Paths in the file are relative to the file. A prior whose section is missing is absent with reason
+"not configured". Secrets (the Mapbox token) are never read from the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import hashlib
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from priorkit.errors import ConfigError
+
+__all__ = [
+    "EgoWindow",
+    "FramesConfig",
+    "SdConfig",
+    "HdConfig",
+    "HdPerturbation",
+    "SatelliteConfig",
+    "OutputConfig",
+    "CacheConfig",
+    "RunConfig",
+    "load_config",
+]
+
+
+@dataclass(frozen=True)
+class EgoWindow:
+    """The ego-centric bird's-eye window every prior is cropped to.
+
+    The window spans ``x in [-length_m/2, length_m/2]`` (forward) and ``y in [-width_m/2, width_m/2]``
+    (left) in the ego frame. Its raster canvas has ``height_px = length_m / resolution_m`` rows and
+    ``width_px = width_m / resolution_m`` columns; forward is up and left is left, so pixel (row r, col c)
+    covers the square centred at ``x = length_m/2 - (r + 0.5)·res``, ``y = width_m/2 - (c + 0.5)·res``.
+    This is the only place where the window's numbers are spelled.
+    """
+
+    length_m: float = 60.0
+    width_m: float = 30.0
+    resolution_m: float = 0.3
+    points_per_polyline: int = 11
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "width_m", "resolution_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"[window] {name} must be a positive number of metres, got {value!r}")
+        for name in ("length_m", "width_m"):
+            ratio = getattr(self, name) / self.resolution_m
+            if abs(ratio - round(ratio)) > 1e-6:
+                raise ConfigError(
+                    f"[window] {name} = {getattr(self, name)} is not a whole number of pixels of "
+                    f"resolution_m = {self.resolution_m}; choose values whose ratio is an integer"
+                )
+        if not (isinstance(self.points_per_polyline, int) and self.points_per_polyline >= 2):
+            raise ConfigError(
+                f"[window] points_per_polyline must be an integer >= 2, got {self.points_per_polyline!r}"
+            )
+
+    @property
+    def half_length_m(self) -> float:
+        """Half the window's extent along ego x (forward), metres."""
+        return self.length_m / 2.0
+
+    @property
+    def half_width_m(self) -> float:
+        """Half the window's extent along ego y (left), metres."""
+        return self.width_m / 2.0
+
+    @property
+    def half_diagonal_m(self) -> float:
+        """Distance from the ego to a window corner, metres: the radius of any window's footprint."""
+        return math.hypot(self.half_length_m, self.half_width_m)
+
+    @property
+    def height_px(self) -> int:
+        """Canvas rows H (along ego x)."""
+        return int(round(self.length_m / self.resolution_m))
+
+    @property
+    def width_px(self) -> int:
+        """Canvas columns W (along ego y)."""
+        return int(round(self.width_m / self.resolution_m))
+
+    def corners_ego(self) -> np.ndarray:
+        """The window's corners in the ego frame, [4, 2] float64 metres.
+
+        Order: front-left, front-right, rear-right, rear-left (clockwise seen from above).
+        """
+        hl, hw = self.half_length_m, self.half_width_m
+        return np.array([[hl, hw], [hl, -hw], [-hl, -hw], [-hl, hw]], dtype=np.float64)
+
+    def ego_to_pixel(self, xy_ego: np.ndarray) -> np.ndarray:
+        """Ego-frame metres [..., 2] (x, y) to OpenCV pixel coordinates [..., 2] (u = col, v = row).
+
+        OpenCV puts pixel centres at integers, so the centre of pixel (r, c) maps to (u, v) = (c, r).
+        """
+        xy = np.asarray(xy_ego, dtype=np.float64)
+        u = (self.half_width_m - xy[..., 1]) / self.resolution_m - 0.5
+        v = (self.half_length_m - xy[..., 0]) / self.resolution_m - 0.5
+        return np.stack([u, v], axis=-1)
+
+    def pixel_centres_ego(self) -> np.ndarray:
+        """Ego-frame centre of every canvas pixel, [H, W, 2] float64 metres (x, y)."""
+        r = np.arange(self.height_px, dtype=np.float64)
+        c = np.arange(self.width_px, dtype=np.float64)
+        x = self.half_length_m - (r + 0.5) * self.resolution_m
+        y = self.half_width_m - (c + 0.5) * self.resolution_m
+        xx, yy = np.meshgrid(x, y, indexing="ij")
+        return np.stack([xx, yy], axis=-1)
+
+    def to_json(self) -> dict[str, Any]:
+        """The window as a JSON-able dict (for shard metadata)."""
+        return {
+            "length_m": self.length_m,
+            "width_m": self.width_m,
+            "resolution_m": self.resolution_m,
+            "points_per_polyline": self.points_per_polyline,
+            "height_px": self.height_px,
+            "width_px": self.width_px,
+            "frame": "ego: x forward, y left, z up; canvas row 0 = front, col 0 = left",
+        }
+
+
+FRAME_SOURCES = ("av2", "nuscenes", "gps", "lanes")
+DEFAULT_RATE_HZ = {"av2": 10.0, "nuscenes": None, "gps": None, "lanes": None}
+
+
+@dataclass(frozen=True)
+class FramesConfig:
+    """Where frames come from.
+
+    ``source``: av2 | nuscenes | gps | lanes. ``logs``: resolved log paths (globs expanded). ``rate_hz``:
+    frame rate; None means the source's default (Argoverse 2: 10 Hz; nuScenes: its keyframes; GPS logs:
+    every row).
+    """
+
+    source: str = "av2"
+    logs: tuple[Path, ...] = ()
+    rate_hz: float | None = None
+    lane_spacing_m: float = 2.0
+    split_tile_m: float = 100.0
+    split_val_fraction: float = 0.2
+    split_seed: int = 0
+    nuscenes_version: str = "v1.0-mini"
+
+    def __post_init__(self) -> None:
+        if self.source not in FRAME_SOURCES:
+            raise ConfigError(
+                f"[frames] source = {self.source!r} is not one of {', '.join(FRAME_SOURCES)}"
+            )
+        if self.rate_hz is not None and not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
+            raise ConfigError(f"[frames] rate_hz must be positive, got {self.rate_hz!r}")
+
+    @property
+    def effective_rate_hz(self) -> float | None:
+        """The frame rate in use: ``rate_hz`` or the source's default (None = every pose / keyframe)."""
+        return self.rate_hz if self.rate_hz is not None else DEFAULT_RATE_HZ[self.source]
+
+
+@dataclass(frozen=True)
+class SdConfig:
+    """The SD vector and SD raster priors (OpenStreetMap).
+
+    Exactly one of ``osm`` (a local ``.osm.pbf`` / ``.osm`` / ``.osm.bz2``) or ``overpass`` (an Overpass
+    API endpoint URL, fetched and cached by ``priorkit fetch``). ``line_width_m``: drawn road thickness
+    in the SD raster, metres. ``antialias``: draw with anti-aliasing (off by default, so every drawn pixel
+    has exactly its class colour).
+    """
+
+    osm: Path | None = None
+    overpass: str | None = None
+    line_width_m: float = 1.5
+    antialias: bool = False
+    overpass_tile_deg: float = 0.1
+
+    def __post_init__(self) -> None:
+        if (self.osm is None) == (self.overpass is None):
+            raise ConfigError(
+                "[sd] needs exactly one of osm = \"path/to/extract.osm.pbf\" or "
+                "overpass = \"https://overpass-api.de/api/interpreter\""
+            )
+        if not self.line_width_m > 0:
+            raise ConfigError(f"[sd] line_width_m must be positive, got {self.line_width_m!r}")
+
+
+@dataclass(frozen=True)
+class HdPerturbation:
+    """Seeded rigid perturbation of the HD prior (off unless the section is given).
+
+    Per frame, an offset drawn from N(0, sigma) per axis (metres, metres, radians) is applied to the HD
+    prior in the ego frame, and polylines are dropped with probability ``dropout``.
+    """
+
+    sigma_x_m: float = 0.0
+    sigma_y_m: float = 0.0
+    sigma_theta_rad: float = 0.0
+    dropout: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class HdConfig:
+    """The HD vector prior and the ground truth; for av2 / nuscenes the map comes with the log.
+
+    ``dataroot``: nuScenes dataroot (with ``maps/expansion``); ``corrections``: per nuScenes location a
+    [dx_m, dy_m, dtheta_rad] correction of its georeference.
+    """
+
+    dataroot: Path | None = None
+    perturb: HdPerturbation | None = None
+    corrections: dict[str, tuple[float, ...]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SatelliteConfig:
+    """The satellite prior: XYZ raster tiles.
+
+    ``tiles``: a preset name (``mapbox-satellite``, ``esri-world-imagery``), an URL template with
+    ``{z}``, ``{x}``, ``{y}`` and optional ``{scale}``, ``mbtiles:PATH`` or ``dir:PATH``. The access token
+    is read from ``MAPBOX_ACCESS_TOKEN`` or ``--token``, never from this file.
+    """
+
+    tiles: str = "mapbox-satellite"
+    encoding: str = "jpeg"
+    jpeg_quality: int = 90
+    tile_size_px: int = 512
+    requests_per_second: float = 10.0
+    max_concurrency: int = 4
+    timeout_s: float = 20.0
+    max_retries: int = 5
+
+    def __post_init__(self) -> None:
+        if self.encoding not in ("jpeg", "png"):
+            raise ConfigError(f"[satellite] encoding must be \"jpeg\" or \"png\", got {self.encoding!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"[satellite] jpeg_quality must be 1..100, got {self.jpeg_quality!r}")
+        if self.tile_size_px not in (256, 512):
+            raise ConfigError(f"[satellite] tile_size_px must be 256 or 512, got {self.tile_size_px!r}")
+
+
+OUTPUT_FORMATS = ("parquet", "mcap")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """Shard output: formats written and frames per shard."""
+
+    format: tuple[str, ...] = ("parquet",)
+    frames_per_shard: int = 1000
+
+    def __post_init__(self) -> None:
+        bad = [f for f in self.format if f not in OUTPUT_FORMATS]
+        if bad or not self.format:
+            raise ConfigError(
+                f"[output] format must be a non-empty list of {', '.join(OUTPUT_FORMATS)}, got {list(self.format)}"
+            )
+        if not (isinstance(self.frames_per_shard, int) and self.frames_per_shard >= 1):
+            raise ConfigError(f"[output] frames_per_shard must be an integer >= 1, got {self.frames_per_shard!r}")
+
+
+@dataclass(frozen=True)
+class CacheConfig:
+    """The on-disk fetch cache (OSM from Overpass, tiles)."""
+
+    dir: Path = Path(".priorkit-cache")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One run: every section of the TOML file. ``path`` is the file it came from (None if built in code)."""
+
+    frames: FramesConfig
+    window: EgoWindow = EgoWindow()
+    sd: SdConfig | None = None
+    hd: HdConfig | None = None
+    satellite: SatelliteConfig | None = None
+    output: OutputConfig = OutputConfig()
+    cache: CacheConfig = CacheConfig()
+    path: Path | None = None
+
+    def replace(self, **changes: Any) -> "RunConfig":
+        """A copy with some sections replaced (used by CLI overrides)."""
+        return dataclasses.replace(self, **changes)
+
+    def config_hash(self) -> str:
+        """sha256 (hex) of everything that decides the shards' content.
+
+        Covers the window, frames, priors and output sections, with paths made relative to the config
+        file, so that a clean clone elsewhere hashes the same. The cache location and the config's own
+        path are excluded; no secret is ever part of the config.
+        """
+        base = self.path.parent if self.path is not None else Path.cwd()
+        payload = {
+            name: _canonical(getattr(self, name), base)
+            for name in ("window", "frames", "sd", "hd", "satellite", "output")
+        }
+        text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _canonical(value: Any, base: Path) -> Any:
+    """JSON-able, location-independent form of a config value."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _canonical(getattr(value, f.name), base) for f in dataclasses.fields(value)}
+    if isinstance(value, Path):
+        try:
+            return value.resolve().relative_to(base.resolve()).as_posix()
+        except ValueError:
+            return value.as_posix()
+    if isinstance(value, (tuple, list)):
+        return [_canonical(v, base) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _canonical(v, base) for k, v in sorted(value.items())}
+    return value
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+_SECRET_KEYS = ("token", "access_token", "mapbox_token", "api_key", "key")
+_SECTIONS: dict[str, type] = {
+    "window": EgoWindow,
+    "frames": FramesConfig,
+    "sd": SdConfig,
+    "hd": HdConfig,
+    "satellite": SatelliteConfig,
+    "output": OutputConfig,
+    "cache": CacheConfig,
+}
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read a run config from a TOML file; paths inside are resolved relative to the file.
+
+    Raises:
+        ConfigError: the file is missing or not TOML, a section or key is unknown, a value has the wrong
+            type, a glob in ``[frames] logs`` matches nothing, or a secret is written in the file.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist; pass the path of a priorkit TOML config") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from None
+    return config_from_dict(raw, path=path)
+
+
+def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig:
+    """Build a :class:`RunConfig` from a parsed TOML table (paths relative to ``path``'s folder)."""
+    where = str(path) if path is not None else "config"
+    base = path.parent if path is not None else Path.cwd()
+    unknown = sorted(set(raw) - set(_SECTIONS))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown section(s) [{'], ['.join(unknown)}]; known: {', '.join(_SECTIONS)}"
+        )
+    if "frames" not in raw:
+        raise ConfigError(f"{where}: the [frames] section is required (source and logs)")
+    sections: dict[str, Any] = {}
+    for name, cls in _SECTIONS.items():
+        if name not in raw:
+            continue
+        table = raw[name]
+        if not isinstance(table, dict):
+            raise ConfigError(f"{where}: [{name}] must be a table")
+        _reject_secrets(table, name, where)
+        if name == "frames":
+            table = dict(table)
+            table["logs"] = _expand_logs(table.get("logs", []), base, where)
+        sections[name] = _build(cls, table, name, where, base)
+    return RunConfig(path=path, **sections)
+
+
+def _reject_secrets(table: dict[str, Any], section: str, where: str) -> None:
+    for key in table:
+        if key.lower() in _SECRET_KEYS:
+            raise ConfigError(
+                f"{where}: [{section}] {key} looks like a secret; secrets never go in the config file. "
+                "Set MAPBOX_ACCESS_TOKEN in the environment or pass --token"
+            )
+
+
+def _expand_logs(entries: Any, base: Path, where: str) -> list[Path]:
+    if isinstance(entries, str):
+        entries = [entries]
+    if not isinstance(entries, list) or not all(isinstance(e, str) for e in entries):
+        raise ConfigError(f"{where}: [frames] logs must be a list of paths or globs")
+    paths: list[Path] = []
+    for entry in entries:
+        pattern = entry if Path(entry).is_absolute() else str(base / entry)
+        if glob.has_magic(pattern):
+            matches = sorted(Path(p) for p in glob.glob(pattern))
+            if not matches:
+                raise ConfigError(f"{where}: [frames] logs glob {entry!r} matches no file or folder")
+            paths.extend(matches)
+        else:
+            paths.append(Path(pattern))
+    return paths
+
+
+def _build(cls: type, table: dict[str, Any], section: str, where: str, base: Path) -> Any:
+    """Instantiate a frozen dataclass from a TOML table, checking keys and coercing types."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key(s) {', '.join(unknown)} in [{section}]; known: {', '.join(sorted(names))}"
+        )
+    kwargs = {
+        key: _coerce(value, hints[key], f"[{section}] {key}", where, base) for key, value in table.items()
+    }
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: [{section}]: {exc}") from None
+
+
+def _coerce(value: Any, hint: Any, key: str, where: str, base: Path) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], key, where, base)
+    if hint is Path:
+        if not isinstance(value, (str, Path)):
+            raise ConfigError(f"{where}: {key} must be a path string, got {value!r}")
+        p = Path(value)
+        return p if p.is_absolute() else base / p
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: {key} must be a list, got {value!r}")
+        return tuple(_coerce(v, args[0], key, where, base) for v in value)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: {key} must be a table, got {value!r}")
+        return {str(k): _coerce(v, args[1], f"{key}.{k}", where, base) for k, v in value.items()}
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: {key} must be a table, got {value!r}")
+        return _build(hint, value, key.strip("[]").replace("] ", "."), where, base)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: {key} must be a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: {key} must be an integer, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: {key} must be true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: {key} must be a string, got {value!r}")
+        return value
+    return value
