@@ -131,6 +131,7 @@ class UMPEConfig:
         lambda_t / lambda_r: weights of the SE(2) regulariser lambda_t·|T|^2 + lambda_r·dtheta^2.
         se2_hidden: hidden width of the SE(2) regressors; None = C / 2.
         gate_hidden: hidden width of the gating network; None = C / 4.
+        raster_align_hidden: hidden width of the raster micro-alignment regressor; None = C / 4.
         film_dim: D, width of the learned raster source embedding.
         raster_output_stride: 32 (plain ResNet-18, the paper), 16 or 8 (last stages dilated instead of
             strided: same parameters, finer raster features, more compute).
@@ -159,6 +160,7 @@ class UMPEConfig:
     lambda_r: float = 1.0
     se2_hidden: int | None = None
     gate_hidden: int | None = None
+    raster_align_hidden: int | None = None
     film_dim: int = 64
     raster_output_stride: int = 32
     pretrained_backbone: None = None
@@ -201,6 +203,11 @@ class UMPEConfig:
     def gate_width(self) -> int:
         """Hidden width of the gating networks."""
         return self.gate_hidden if self.gate_hidden is not None else max(4, self.channels // 4)
+
+    @property
+    def raster_align_width(self) -> int:
+        """Hidden width of the raster micro-alignment regressor."""
+        return self.raster_align_hidden if self.raster_align_hidden is not None else max(8, self.channels // 4)
 
     @property
     def token_in_dim(self) -> int:
