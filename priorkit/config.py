@@ -145,7 +145,9 @@ class FramesConfig:
 
     ``source``: av2 | nuscenes | gps | lanes. ``logs``: resolved log paths (globs expanded). ``rate_hz``:
     frame rate; None means the source's default (Argoverse 2: 10 Hz; nuScenes: its keyframes; GPS logs:
-    every row).
+    every row). ``city``: Argoverse 2 city code where the map archive's name does not give it.
+    ``lane_spacing_m`` and ``split_*``: the ``lanes`` source (poses sampled along the HD map's lanes,
+    split by area); ``nuscenes_version``: the nuScenes tables' version folder.
     """
 
     source: str = "av2"
@@ -156,6 +158,7 @@ class FramesConfig:
     split_val_fraction: float = 0.2
     split_seed: int = 0
     nuscenes_version: str = "v1.0-mini"
+    city: str | None = None
 
     def __post_init__(self) -> None:
         if self.source not in FRAME_SOURCES:

@@ -1,0 +1,219 @@
+"""Polyline sets as coordinates + offsets: clip to the ego window and resample by arc length.
+
+Pure NumPy and vectorised over whole sets: a frame's work is a handful of array operations over the
+segments near the ego, never a Python loop over polylines.
+
+A set of N polylines is ``coords`` [V, 2] with ``offsets`` [N + 1] (polyline i is
+``coords[offsets[i]:offsets[i+1]]``), the GeoArrow / shapely 2 layout. Clipping works on *segments*:
+a segment is identified by the index of its first vertex, and two segments continue one another when
+their ids are consecutive within one polyline. That lets a caller clip any subset of a map's segments
+(those a spatial index returned) and still get polylines that are joined wherever the map's are.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "ClippedPieces",
+    "segments_of",
+    "clip_segments_to_box",
+    "clip_polylines_to_box",
+    "resample_pieces",
+    "piece_lengths",
+]
+
+#: Pieces shorter than this (metres) are dropped: a line that only touches the window has no extent in it.
+MIN_PIECE_LENGTH_M = 1e-6
+
+
+@dataclass(frozen=True)
+class ClippedPieces:
+    """The parts of polylines inside a box.
+
+    ``coords``: [V, 2] float64; ``offsets``: [K + 1] int64 (piece k is ``coords[offsets[k]:offsets[k+1]]``,
+    at least 2 vertices); ``parent``: [K] int64, the polyline each piece came from.
+    """
+
+    coords: np.ndarray
+    offsets: np.ndarray
+    parent: np.ndarray
+
+    @property
+    def count(self) -> int:
+        """Number of pieces K."""
+        return int(self.parent.shape[0])
+
+    @staticmethod
+    def empty() -> "ClippedPieces":
+        """No pieces."""
+        return ClippedPieces(np.zeros((0, 2)), np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64))
+
+
+def segments_of(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Segment table of a polyline set.
+
+    Args:
+        offsets: [N + 1] polyline offsets into a coordinate array.
+
+    Returns:
+        ``start`` [S] int64, the coordinate index of each segment's first vertex (its second is
+        ``start + 1``), and ``parent`` [S] int64, the polyline of each segment. Polylines with fewer than
+        two vertices have no segment.
+    """
+    offsets = np.asarray(offsets, dtype=np.int64)
+    counts = np.maximum(np.diff(offsets) - 1, 0)
+    parent = np.repeat(np.arange(counts.shape[0], dtype=np.int64), counts)
+    first = np.repeat(offsets[:-1] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    start = first + np.arange(parent.shape[0], dtype=np.int64)
+    return start, parent
+
+
+def clip_segments_to_box(
+    p0: np.ndarray,
+    p1: np.ndarray,
+    segment_id: np.ndarray,
+    parent: np.ndarray,
+    half_x_m: float,
+    half_y_m: float,
+) -> ClippedPieces:
+    """Clip segments to the box ``|x| <= half_x_m, |y| <= half_y_m`` and join them into pieces.
+
+    Liang–Barsky on every segment at once. Consecutive kept segments are one piece when their ids are
+    consecutive, they share a parent and neither was cut at the joint; a line that leaves and re-enters
+    the box becomes several pieces. Pieces shorter than :data:`MIN_PIECE_LENGTH_M` (a line touching a
+    corner or running into the box's edge at one point) are dropped.
+
+    Args:
+        p0, p1: [S, 2] float64 segment endpoints (box frame, metres), in ascending ``segment_id`` order.
+        segment_id: [S] int64 ids, consecutive along a polyline (e.g. ``segments_of`` starts).
+        parent: [S] int64 polyline of each segment.
+        half_x_m, half_y_m: the box's half extents, metres.
+
+    Returns:
+        The pieces, each with its parent.
+    """
+    p0 = np.asarray(p0, dtype=np.float64)
+    p1 = np.asarray(p1, dtype=np.float64)
+    if p0.shape[0] == 0:
+        return ClippedPieces.empty()
+    d = p1 - p0
+    t0 = np.zeros(p0.shape[0])
+    t1 = np.ones(p0.shape[0])
+    keep = np.ones(p0.shape[0], dtype=bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis, half in ((0, half_x_m), (1, half_y_m)):
+            for p, q in ((-d[:, axis], p0[:, axis] + half), (d[:, axis], half - p0[:, axis])):
+                parallel = p == 0
+                keep &= ~(parallel & (q < 0))
+                r = q / p
+                entering = p < 0
+                leaving = p > 0
+                t0 = np.where(entering, np.maximum(t0, r), t0)
+                t1 = np.where(leaving, np.minimum(t1, r), t1)
+    keep &= t0 <= t1
+    if not keep.any():
+        return ClippedPieces.empty()
+    idx = np.flatnonzero(keep)
+    t0k, t1k = t0[idx], t1[idx]
+    a = p0[idx] + t0k[:, None] * d[idx]
+    b = p0[idx] + t1k[:, None] * d[idx]
+    sid = np.asarray(segment_id)[idx]
+    par = np.asarray(parent)[idx]
+    # A kept segment starts a new piece unless it continues the previous kept one.
+    new_piece = np.ones(idx.shape[0], dtype=bool)
+    if idx.shape[0] > 1:
+        continues = (sid[1:] == sid[:-1] + 1) & (par[1:] == par[:-1]) & (t1k[:-1] >= 1.0) & (t0k[1:] <= 0.0)
+        new_piece[1:] = ~continues
+    piece_of_seg = np.cumsum(new_piece) - 1
+    n_pieces = int(piece_of_seg[-1]) + 1
+    seg_per_piece = np.bincount(piece_of_seg, minlength=n_pieces)
+    # Vertices: each piece's first segment contributes a and b, every other segment b.
+    verts_per_piece = seg_per_piece + 1
+    offsets = np.concatenate([[0], np.cumsum(verts_per_piece)]).astype(np.int64)
+    coords = np.empty((int(offsets[-1]), 2))
+    # Position of each segment's b vertex: piece start + 1 + rank of the segment within its piece.
+    seg_start_of_piece = np.concatenate([[0], np.cumsum(seg_per_piece)[:-1]])
+    rank = np.arange(idx.shape[0]) - seg_start_of_piece[piece_of_seg]
+    coords[offsets[piece_of_seg] + 1 + rank] = b
+    first_seg = np.flatnonzero(new_piece)
+    coords[offsets[:-1]] = a[first_seg]
+    pieces_parent = par[first_seg]
+    lengths = piece_lengths(coords, offsets)
+    good = lengths >= MIN_PIECE_LENGTH_M
+    if not good.all():
+        return _select_pieces(coords, offsets, pieces_parent, good)
+    return ClippedPieces(coords, offsets, pieces_parent)
+
+
+def _select_pieces(coords: np.ndarray, offsets: np.ndarray, parent: np.ndarray, mask: np.ndarray) -> ClippedPieces:
+    counts = np.diff(offsets)[mask]
+    if counts.shape[0] == 0:
+        return ClippedPieces.empty()
+    vertex_mask = np.repeat(mask, np.diff(offsets))
+    new_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return ClippedPieces(coords[vertex_mask], new_offsets, parent[mask])
+
+
+def clip_polylines_to_box(coords: np.ndarray, offsets: np.ndarray, half_x_m: float, half_y_m: float) -> ClippedPieces:
+    """Clip a whole polyline set (coords [V, 2], offsets [N + 1]) to ``|x| <= half_x_m, |y| <= half_y_m``."""
+    coords = np.asarray(coords, dtype=np.float64)
+    start, parent = segments_of(offsets)
+    return clip_segments_to_box(coords[start], coords[start + 1], start, parent, half_x_m, half_y_m)
+
+
+def piece_lengths(coords: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Arc length of each polyline of a set, [K] float64 metres."""
+    coords = np.asarray(coords, dtype=np.float64)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    if coords.shape[0] == 0:
+        return np.zeros(offsets.shape[0] - 1)
+    seg = np.linalg.norm(np.diff(coords, axis=0), axis=1)
+    # Zero the "segments" that join the last vertex of one polyline to the first of the next.
+    ends = offsets[1:-1] - 1
+    seg[ends[(ends >= 0) & (ends < seg.shape[0])]] = 0.0
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    return cum[offsets[1:] - 1] - cum[offsets[:-1]]
+
+
+def resample_pieces(coords: np.ndarray, offsets: np.ndarray, n_points: int) -> np.ndarray:
+    """Resample every polyline of a set uniformly by arc length to exactly ``n_points`` points.
+
+    The first and last points are kept; interior points are placed at equal arc-length spacing along the
+    polyline (so corners may be cut). A zero-length polyline gives ``n_points`` copies of its first vertex.
+
+    Args:
+        coords: [V, 2] float coordinates; offsets: [K + 1] int offsets, every polyline with >= 1 vertex.
+        n_points: points per output polyline (>= 2).
+
+    Returns:
+        [K, n_points, 2] float64.
+    """
+    coords = np.asarray(coords, dtype=np.float64)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    k = offsets.shape[0] - 1
+    if k == 0:
+        return np.zeros((0, n_points, 2))
+    seg = np.linalg.norm(np.diff(coords, axis=0), axis=1) if coords.shape[0] > 1 else np.zeros(0)
+    ends = offsets[1:-1] - 1
+    seg[ends[(ends >= 0) & (ends < seg.shape[0])]] = 0.0
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    start_c = cum[offsets[:-1]]
+    end_c = cum[offsets[1:] - 1]
+    frac = np.linspace(0.0, 1.0, n_points)
+    target = start_c[:, None] + (end_c - start_c)[:, None] * frac[None, :]
+    i = np.searchsorted(cum, target, side="right") - 1
+    lo = offsets[:-1, None]
+    hi = np.maximum(offsets[1:, None] - 2, lo)  # last segment's first vertex
+    i = np.clip(i, lo, hi)
+    j = np.minimum(i + 1, offsets[1:, None] - 1)
+    seg_len = cum[j] - cum[i]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(seg_len > 0, (target - cum[i]) / seg_len, 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    out = coords[i] + t[..., None] * (coords[j] - coords[i])
+    out[:, 0] = coords[offsets[:-1]]
+    out[:, -1] = coords[offsets[1:] - 1]
+    return out

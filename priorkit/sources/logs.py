@@ -1,0 +1,240 @@
+"""Frames of a driving log, and the generic GPS log reader.
+
+:class:`LogFrames` is what every frame source returns: one log's frames as arrays, in the log's metric
+CRS. :func:`select_frames` is the design's rule: frame k has time t0 + k / rate_hz and takes the nearest
+pose within half a period (none: no frame k).
+
+GPS logs are CSV or Parquet files with one fix per row:
+
+- a time column: ``timestamp_ns`` (integer nanoseconds) or ``timestamp_s`` / ``timestamp`` (seconds);
+- ``lat`` / ``latitude`` and ``lon`` / ``longitude``: WGS84 degrees;
+- ``heading_deg`` / ``heading``: compass heading, **degrees clockwise from true north** (0 = north,
+  90 = east), as GNSS receivers report it.
+
+The log's CRS is a transverse Mercator centred on its first fix; headings become grid yaw with the
+meridian convergence (:meth:`priorkit.geometry.projection.LogCRS.heading_to_yaw`).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from priorkit.errors import LogError
+from priorkit.geometry.projection import LogCRS, transverse_mercator_crs
+from priorkit.priors.base import Pose
+
+__all__ = ["LogFrames", "select_frames", "split_from_path", "read_gps_log", "check_finite"]
+
+SPLIT_NAMES = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class LogFrames:
+    """One log's frames in its metric CRS.
+
+    Arrays are [F]: ``frame_index`` int64, ``timestamp_ns`` int64 (frame time), ``x_m``, ``y_m`` (log CRS
+    metres), ``yaw_rad`` (CCW from the CRS's +x), ``lon_deg``, ``lat_deg`` (WGS84). ``split``: [F] object
+    array of "train" / "val" / "test" / None. ``frame_source``: "log" or "lanes". ``map_path``: the log's
+    HD map file where the dataset has one.
+    """
+
+    log_id: str
+    source_path: Path
+    crs: LogCRS
+    frame_index: np.ndarray
+    timestamp_ns: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    yaw_rad: np.ndarray
+    lon_deg: np.ndarray
+    lat_deg: np.ndarray
+    split: np.ndarray
+    frame_source: str = "log"
+    map_path: Path | None = None
+
+    def __len__(self) -> int:
+        return int(self.frame_index.shape[0])
+
+    def pose(self, i: int) -> Pose:
+        """The i-th frame's pose (i is a position in these arrays, not a frame_index)."""
+        return Pose(
+            frame_index=int(self.frame_index[i]),
+            timestamp_ns=int(self.timestamp_ns[i]),
+            x_m=float(self.x_m[i]),
+            y_m=float(self.y_m[i]),
+            yaw_rad=float(self.yaw_rad[i]),
+            lon_deg=float(self.lon_deg[i]),
+            lat_deg=float(self.lat_deg[i]),
+        )
+
+    def bbox_m(self) -> tuple[float, float, float, float]:
+        """(min_x, min_y, max_x, max_y) of the ego positions, log CRS metres."""
+        return (float(self.x_m.min()), float(self.y_m.min()), float(self.x_m.max()), float(self.y_m.max()))
+
+    def subset(self, positions: np.ndarray) -> "LogFrames":
+        """The frames at the given positions (a new LogFrames)."""
+        arrays = {
+            name: getattr(self, name)[positions]
+            for name in ("frame_index", "timestamp_ns", "x_m", "y_m", "yaw_rad", "lon_deg", "lat_deg", "split")
+        }
+        return LogFrames(
+            log_id=self.log_id,
+            source_path=self.source_path,
+            crs=self.crs,
+            frame_source=self.frame_source,
+            map_path=self.map_path,
+            **arrays,
+        )
+
+
+def select_frames(timestamps_ns: np.ndarray, rate_hz: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pick frames at a fixed rate from sorted pose timestamps.
+
+    Frame k has time ``t0 + k / rate_hz`` (t0 the first pose's time) and takes the nearest pose within half
+    a period; where none is that close there is no frame k. With ``rate_hz`` None every pose is a frame.
+
+    Args:
+        timestamps_ns: [T] int64, strictly increasing.
+        rate_hz: frames per second, or None.
+
+    Returns:
+        ``frame_index`` [F] int64 (k), ``frame_time_ns`` [F] int64, ``pose_index`` [F] int64 into the input.
+    """
+    ts = np.asarray(timestamps_ns, dtype=np.int64)
+    if ts.size == 0:
+        return (np.zeros(0, np.int64),) * 3
+    if rate_hz is None:
+        idx = np.arange(ts.size, dtype=np.int64)
+        return idx, ts.copy(), idx
+    period_ns = 1e9 / rate_hz
+    t0 = int(ts[0])
+    k_max = int(math.floor((int(ts[-1]) - t0) / period_ns + 0.5))
+    k = np.arange(k_max + 1, dtype=np.int64)
+    frame_t = t0 + np.round(k * period_ns).astype(np.int64)
+    right = np.clip(np.searchsorted(ts, frame_t), 1, ts.size - 1) if ts.size > 1 else np.zeros_like(k)
+    left = np.maximum(right - 1, 0)
+    pick = np.where(np.abs(ts[right] - frame_t) < np.abs(frame_t - ts[left]), right, left)
+    ok = np.abs(ts[pick] - frame_t) <= period_ns / 2.0
+    return k[ok], frame_t[ok], pick[ok].astype(np.int64)
+
+
+def split_from_path(path: Path) -> str | None:
+    """The official split where a log's folder says it (a path component named train, val or test)."""
+    for part in reversed(path.resolve().parts[:-1] if path.is_file() else path.resolve().parts):
+        if part.lower() in SPLIT_NAMES:
+            return part.lower()
+    return None
+
+
+def check_finite(values: dict[str, np.ndarray], path: Path) -> None:
+    """Raise a :class:`LogError` naming the file, column and row of the first non-finite value."""
+    for name, arr in values.items():
+        bad = ~np.isfinite(np.asarray(arr, dtype=np.float64))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise LogError(
+                f"{path}: row {row} has a non-finite {name} ({arr[row]!r}); "
+                f"{int(bad.sum())} row(s) in all. Remove or repair those rows and rerun"
+            )
+
+
+_TIME_COLUMNS = {"timestamp_ns": 1, "timestamp_s": 1_000_000_000, "timestamp": 1_000_000_000}
+_ALIASES = {"lat": ("lat", "latitude"), "lon": ("lon", "longitude", "lng"), "heading": ("heading_deg", "heading")}
+
+
+def _read_table(path: Path) -> dict[str, np.ndarray]:
+    if not path.exists():
+        raise LogError(f"GPS log {path} does not exist; check [frames] logs in the config")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            table = pq.read_table(path)
+            return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+        if suffix == ".csv":
+            with path.open(newline="", encoding="utf-8") as fh:
+                reader = csv.DictReader(fh)
+                rows = list(reader)
+                names = reader.fieldnames or []
+            return {n.strip(): np.array([r[n] for r in rows], dtype=object) for n in names}
+    except (pa.ArrowInvalid, OSError, csv.Error, UnicodeDecodeError) as exc:
+        raise LogError(f"GPS log {path} cannot be read ({exc}); is it a complete CSV / Parquet file?") from None
+    raise LogError(f"GPS log {path} must be a .csv or .parquet file")
+
+
+def _column(table: dict[str, np.ndarray], names: tuple[str, ...], path: Path, what: str) -> np.ndarray:
+    for n in names:
+        if n in table:
+            return table[n]
+    raise LogError(
+        f"GPS log {path} has no {what} column (looked for {', '.join(names)}; found {', '.join(table) or 'none'})"
+    )
+
+
+def _as_float(values: np.ndarray, name: str, path: Path) -> np.ndarray:
+    try:
+        return np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        for row, v in enumerate(values):
+            try:
+                float(v)
+            except (TypeError, ValueError):
+                raise LogError(f"{path}: row {row} has a {name} that is not a number: {v!r}") from None
+        raise
+
+
+def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
+    """Read a GPS log (CSV or Parquet; see the module docstring for its columns) into frames.
+
+    Raises:
+        LogError: missing file or column, an empty log, non-numeric or non-finite values (naming the
+            row), latitudes/longitudes out of range, or repeated timestamps.
+    """
+    path = Path(path)
+    table = _read_table(path)
+    time_name = next((n for n in _TIME_COLUMNS if n in table), None)
+    if time_name is None:
+        raise LogError(f"GPS log {path} has no time column (timestamp_ns, timestamp_s or timestamp)")
+    lat = _as_float(_column(table, _ALIASES["lat"], path, "latitude"), "lat", path)
+    lon = _as_float(_column(table, _ALIASES["lon"], path, "longitude"), "lon", path)
+    heading = _as_float(_column(table, _ALIASES["heading"], path, "heading"), "heading", path)
+    t_raw = _as_float(table[time_name], time_name, path)
+    if lat.size == 0:
+        raise LogError(f"GPS log {path} has no rows")
+    check_finite({time_name: t_raw, "lat": lat, "lon": lon, "heading": heading}, path)
+    bad = np.flatnonzero((np.abs(lat) > 90) | (np.abs(lon) > 180))
+    if bad.size:
+        raise LogError(f"{path}: row {int(bad[0])} has lat/lon out of range ({lat[bad[0]]}, {lon[bad[0]]})")
+    if time_name == "timestamp_ns":
+        ts = np.asarray(table[time_name]).astype(np.int64)
+    else:
+        ts = np.round(t_raw * _TIME_COLUMNS[time_name]).astype(np.int64)
+    order = np.argsort(ts, kind="stable")
+    ts, lat, lon, heading = ts[order], lat[order], lon[order], heading[order]
+    dup = np.flatnonzero(np.diff(ts) == 0)
+    if dup.size:
+        raise LogError(f"{path}: timestamp {int(ts[dup[0]])} appears more than once; each fix needs its own time")
+    crs = transverse_mercator_crs(float(lat[0]), float(lon[0]), name="tmerc@first-fix")
+    frame_index, frame_t, pick = select_frames(ts, rate_hz)
+    x, y = crs.to_metric(lon[pick], lat[pick])
+    yaw = crs.heading_to_yaw(heading[pick], lon[pick], lat[pick])
+    split = split_from_path(path)
+    return LogFrames(
+        log_id=path.stem,
+        source_path=path,
+        crs=crs,
+        frame_index=frame_index,
+        timestamp_ns=frame_t,
+        x_m=np.asarray(x, dtype=np.float64),
+        y_m=np.asarray(y, dtype=np.float64),
+        yaw_rad=np.asarray(yaw, dtype=np.float64),
+        lon_deg=lon[pick],
+        lat_deg=lat[pick],
+        split=np.array([split] * frame_index.size, dtype=object),
+    )

@@ -1,0 +1,314 @@
+"""OpenStreetMap roads: read an extract once (pyosmium), project it once per log CRS, index it once.
+
+:func:`read_osm_roads` parses the highway ways of a ``.osm.pbf`` / ``.osm`` / ``.osm.bz2`` file into WGS84
+arrays (coordinates + offsets, the GeoArrow layout) with their SD class. :func:`project_roads` moves
+them into a log's metric CRS and builds a :class:`RoadNetwork`: a segment table and a shapely STRtree over
+short chunks of consecutive segments, so a frame's work is one index query and a clip.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import osmium
+import shapely
+
+from priorkit.errors import OsmError
+from priorkit.geometry.polylines import segments_of
+from priorkit.geometry.projection import LogCRS
+from priorkit.schemas import SD_CLASS_NAMES, osm_highway_class
+
+__all__ = ["OsmRoads", "RoadNetwork", "read_osm_roads", "project_roads", "OSM_ATTRIBUTION"]
+
+log = logging.getLogger(__name__)
+
+OSM_ATTRIBUTION = "Map data © OpenStreetMap contributors, ODbL 1.0"
+
+#: Segments per indexed chunk: short enough that a query returns little beyond the window.
+CHUNK_SEGMENTS = 16
+
+_SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.bz2", ".osm.gz", ".osm.xml")
+
+
+@dataclass(frozen=True)
+class OsmRoads:
+    """The road ways of one OSM extract, in WGS84.
+
+    ``lonlat``: [V, 2] float64 degrees (lon, lat); ``offsets``: [N + 1] int64 (way piece i is
+    ``lonlat[offsets[i]:offsets[i+1]]``, >= 2 vertices); ``sd_class``: [N] int8; ``way_id``: [N] int64 (a
+    way split at nodes without a location gives several pieces with one id). ``bounds_lonlat``: the
+    extract's coverage (min_lon, min_lat, max_lon, max_lat), from the file header, else from its nodes
+    (``bounds_source`` says which). ``skipped_short``: way pieces with under two located nodes, skipped;
+    ``dropped``: ways dropped as not roads on the ground; ``split_missing``: ways split at nodes without a
+    location.
+    """
+
+    path: Path
+    lonlat: np.ndarray
+    offsets: np.ndarray
+    sd_class: np.ndarray
+    way_id: np.ndarray
+    bounds_lonlat: tuple[float, float, float, float]
+    bounds_source: str
+    skipped_short: int
+    dropped: int
+    split_missing: int
+
+    @property
+    def count(self) -> int:
+        """Number of way pieces N."""
+        return int(self.sd_class.shape[0])
+
+    def class_counts(self) -> dict[str, int]:
+        """Way pieces per SD class name."""
+        counts = np.bincount(self.sd_class.astype(np.int64), minlength=len(SD_CLASS_NAMES))
+        return {name: int(c) for name, c in zip(SD_CLASS_NAMES, counts)}
+
+    def describe(self) -> dict[str, object]:
+        """JSON-able description for shard metadata."""
+        return {
+            "kind": "osm-file",
+            "file": self.path.name,
+            "ways": self.count,
+            "bounds_lonlat": list(self.bounds_lonlat),
+            "bounds_source": self.bounds_source,
+            "skipped_short": self.skipped_short,
+            "dropped_not_roads": self.dropped,
+            "reader": f"pyosmium {osmium.version.pyosmium_release}",
+            "attribution": [OSM_ATTRIBUTION],
+        }
+
+
+def _check_path(path: Path) -> None:
+    if not path.exists():
+        raise OsmError(
+            f"OSM extract {path} does not exist; check [sd] osm in the config, or use overpass = \"URL\" "
+            "and run `priorkit fetch`"
+        )
+    if not path.is_file():
+        raise OsmError(f"OSM extract {path} is not a file")
+    if not any(path.name.endswith(s) for s in _SUFFIXES):
+        raise OsmError(f"OSM extract {path} must end in one of {', '.join(_SUFFIXES)}")
+    if path.stat().st_size == 0:
+        raise OsmError(f"OSM extract {path} is empty; re-download or re-export it")
+
+
+def _header_box(path: Path) -> tuple[float, float, float, float] | None:
+    reader = osmium.io.Reader(str(path), osmium.osm.osm_entity_bits.NOTHING)
+    try:
+        box = reader.header().box()
+    finally:
+        reader.close()
+    if not box.valid():
+        return None
+    return (box.bottom_left.lon, box.bottom_left.lat, box.top_right.lon, box.top_right.lat)
+
+
+@functools.lru_cache(maxsize=4)
+def _read_cached(path_str: str, size: int, mtime_ns: int) -> OsmRoads:
+    return _read(Path(path_str))
+
+
+def read_osm_roads(path: str | Path) -> OsmRoads:
+    """Parse the road ways of an OSM extract (cached per file identity within a process).
+
+    Only ways with a ``highway`` tag are read; those that are not roads on the ground are dropped (see
+    ``schemas/classes.json``). A way whose nodes lack locations is split at them; pieces with under two
+    points are skipped and counted.
+
+    Raises:
+        OsmError: the file is missing, empty, truncated or not an OSM file.
+    """
+    path = Path(path)
+    _check_path(path)
+    st = path.stat()
+    return _read_cached(str(path.resolve()), st.st_size, st.st_mtime_ns)
+
+
+def _read(path: Path) -> OsmRoads:
+    lon: list[float] = []
+    lat: list[float] = []
+    counts: list[int] = []
+    classes: list[int] = []
+    way_ids: list[int] = []
+    skipped = dropped = split = 0
+    try:
+        header_box = _header_box(path)
+        processor = (
+            osmium.FileProcessor(str(path))
+            .with_locations()
+            .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY))
+            .with_filter(osmium.filter.KeyFilter("highway"))
+        )
+        for way in processor:
+            tags = way.tags
+            cls = osm_highway_class(tags.get("highway", ""), {"area": tags.get("area", "")})
+            if cls is None:
+                dropped += 1
+                continue
+            run = 0
+            kept_before, skipped_before = len(counts), skipped
+            missing = False
+            for node in way.nodes:
+                loc = node.location
+                if loc.valid():
+                    lon.append(loc.lon)
+                    lat.append(loc.lat)
+                    run += 1
+                    continue
+                missing = True
+                skipped += _close_run(run, counts, classes, way_ids, lon, lat, cls, way.id)
+                run = 0
+            skipped += _close_run(run, counts, classes, way_ids, lon, lat, cls, way.id)
+            split += missing
+            if len(counts) == kept_before and skipped == skipped_before:
+                skipped += 1  # a way with no located node at all
+    except RuntimeError as exc:
+        raise OsmError(
+            f"OSM extract {path} cannot be read ({exc}); it may be truncated or not an OSM file: re-download it"
+        ) from None
+    lonlat = np.column_stack([np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)]) if lon else np.zeros((0, 2))
+    offsets = np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))]).astype(np.int64)
+    if header_box is not None:
+        bounds, source = header_box, "header"
+    elif lonlat.shape[0]:
+        bounds = (float(lonlat[:, 0].min()), float(lonlat[:, 1].min()), float(lonlat[:, 0].max()), float(lonlat[:, 1].max()))
+        source = "nodes"
+    else:
+        raise OsmError(f"OSM extract {path} holds no road ways and no bounding box; check that it is the right file")
+    roads = OsmRoads(
+        path=path,
+        lonlat=lonlat,
+        offsets=offsets,
+        sd_class=np.asarray(classes, dtype=np.int8),
+        way_id=np.asarray(way_ids, dtype=np.int64),
+        bounds_lonlat=bounds,
+        bounds_source=source,
+        skipped_short=skipped,
+        dropped=dropped,
+        split_missing=split,
+    )
+    log.info(
+        "read %d road ways from %s (%d dropped as not roads, %d pieces skipped as too short, %d split at "
+        "nodes without location)", roads.count, path.name, dropped, skipped, split,
+    )
+    return roads
+
+
+def _close_run(
+    run: int,
+    counts: list[int],
+    classes: list[int],
+    way_ids: list[int],
+    lon: list[float],
+    lat: list[float],
+    cls: int,
+    way_id: int,
+) -> int:
+    """End a run of located nodes: keep it as a piece if it has >= 2 points, else drop its point.
+
+    Returns the number of skipped pieces (0 or 1).
+    """
+    if run >= 2:
+        counts.append(run)
+        classes.append(cls)
+        way_ids.append(way_id)
+        return 0
+    if run == 1:
+        lon.pop()
+        lat.pop()
+        return 1
+    return 0
+
+
+@dataclass(frozen=True)
+class RoadNetwork:
+    """Road ways in one log's metric CRS, indexed for window queries.
+
+    ``coords``: [V, 2] float64 metres; ``offsets``: [N + 1]; ``sd_class``: [N] int8. The segment table
+    (``seg_start`` [S] coordinate index of each segment's first vertex, ``seg_class`` [S] int8) is cut
+    into chunks of up to :data:`CHUNK_SEGMENTS` consecutive segments of one way; ``chunk_start`` /
+    ``chunk_stop`` [C] are their segment ranges and ``tree`` indexes their bounding boxes.
+    ``bounds_lonlat`` is the extract's coverage.
+    """
+
+    coords: np.ndarray
+    offsets: np.ndarray
+    sd_class: np.ndarray
+    seg_start: np.ndarray
+    seg_class: np.ndarray
+    chunk_start: np.ndarray
+    chunk_stop: np.ndarray
+    tree: shapely.STRtree
+    bounds_lonlat: tuple[float, float, float, float]
+
+    def query_boxes(self, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Chunks whose bounding box meets each query box.
+
+        Args:
+            boxes: [F, 4] (min_x, min_y, max_x, max_y) metres in the log CRS.
+
+        Returns:
+            ``frame_offsets`` [F + 1] and ``chunks`` [K]: the chunks of box f are
+            ``chunks[frame_offsets[f]:frame_offsets[f+1]]``, ascending.
+        """
+        geoms = shapely.box(boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3])
+        pairs = self.tree.query(geoms)
+        order = np.lexsort((pairs[1], pairs[0]))
+        frame, chunk = pairs[0][order], pairs[1][order]
+        frame_offsets = np.searchsorted(frame, np.arange(boxes.shape[0] + 1)).astype(np.int64)
+        return frame_offsets, chunk.astype(np.int64)
+
+    def segments_of_chunks(self, chunks: np.ndarray) -> np.ndarray:
+        """Segment indices [S'] of the given chunks (ascending chunks give ascending segments)."""
+        start = self.chunk_start[chunks]
+        lengths = self.chunk_stop[chunks] - start
+        total = int(lengths.sum())
+        if total == 0:
+            return np.zeros(0, dtype=np.int64)
+        shift = np.repeat(start - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+        return shift + np.arange(total, dtype=np.int64)
+
+
+def project_roads(roads: OsmRoads, crs: LogCRS) -> RoadNetwork:
+    """Project an extract's roads into a log's CRS once and index them (chunked segments in an STRtree)."""
+    if roads.count:
+        x, y = crs.to_metric(roads.lonlat[:, 0], roads.lonlat[:, 1])
+        coords = np.column_stack([x, y])
+    else:
+        coords = np.zeros((0, 2))
+    seg_start, seg_parent = segments_of(roads.offsets)
+    seg_class = roads.sd_class[seg_parent] if seg_parent.size else np.zeros(0, np.int8)
+    # Chunks: runs of CHUNK_SEGMENTS consecutive segments within one way.
+    if seg_start.size:
+        first_of_way = np.concatenate([[True], seg_parent[1:] != seg_parent[:-1]])
+        way_rank_start = np.flatnonzero(first_of_way)
+        rank = np.arange(seg_start.size) - np.repeat(way_rank_start, np.diff(np.append(way_rank_start, seg_start.size)))
+        chunk_begin = first_of_way | (rank % CHUNK_SEGMENTS == 0)
+        chunk_start = np.flatnonzero(chunk_begin).astype(np.int64)
+        chunk_stop = np.append(chunk_start[1:], seg_start.size).astype(np.int64)
+        p0, p1 = coords[seg_start], coords[seg_start + 1]
+        lo = np.minimum(p0, p1)
+        hi = np.maximum(p0, p1)
+        cmin = np.minimum.reduceat(lo, chunk_start, axis=0)
+        cmax = np.maximum.reduceat(hi, chunk_start, axis=0)
+        boxes = shapely.box(cmin[:, 0], cmin[:, 1], cmax[:, 0], cmax[:, 1])
+    else:
+        chunk_start = chunk_stop = np.zeros(0, dtype=np.int64)
+        boxes = np.array([], dtype=object)
+    return RoadNetwork(
+        coords=coords,
+        offsets=roads.offsets,
+        sd_class=roads.sd_class,
+        seg_start=seg_start,
+        seg_class=np.asarray(seg_class, dtype=np.int8),
+        chunk_start=chunk_start,
+        chunk_stop=chunk_stop,
+        tree=shapely.STRtree(boxes),
+        bounds_lonlat=roads.bounds_lonlat,
+    )
