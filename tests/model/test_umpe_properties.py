@@ -267,8 +267,9 @@ def test_padded_polylines_get_no_attention() -> None:
     torch.manual_seed(0)
     attn = DualCrossAttention(channels=16, heads=2, eps=1e-4)
     mask = torch.tensor([[True, True, False, False], [False, False, False, False]])
-    _, w = attn.attend(attn.project_queries(torch.randn(2, 9, 16)), torch.randn(2, 4, 16),
-                       torch.rand(2, 4), mask, return_weights=True)
+    with torch.no_grad():
+        _, w = attn.attend(attn.project_queries(torch.randn(2, 9, 16)), torch.randn(2, 4, 16),
+                           torch.rand(2, 4), mask, return_weights=True)
     assert w is not None and torch.isfinite(w).all()
     assert float(w[0, ..., 2:].abs().max()) == 0.0
 
