@@ -266,10 +266,13 @@ def redact(text: str, *extra: str | None) -> str:
         quoted = urllib.parse.quote(s, safe="")
         if quoted != s:
             text = text.replace(quoted, _TOKEN_MASK)
-    return _SECRET_QUERY.sub(
-        lambda m: m.group(0)[: m.start(2) - m.start(0)] + (m.group(2) if m.group(2) == "{token}" else _TOKEN_MASK),
-        text,
-    )
+    def mask(m: re.Match[str]) -> str:
+        whole, value = m.group(0), m.group(2)
+        if value in ("{token}", _TOKEN_MASK):
+            return whole
+        return whole[: len(whole) - len(value)] + _TOKEN_MASK
+
+    return _SECRET_QUERY.sub(mask, text)
 
 
 @contextlib.contextmanager
