@@ -1,0 +1,252 @@
+"""The ``priorkit`` command line: thin, it only calls the public API.
+
+Every command takes ``-v`` / ``-q``; exit code 0 on success, non-zero with one clear line on failure.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from priorkit.errors import PriorkitError
+
+app = typer.Typer(
+    name="priorkit",
+    help="Turn driving logs into ego-centric map priors (SD/HD vector maps, satellite imagery, SD rasters) "
+    "written as Parquet / MCAP training shards.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+err = Console(stderr=True)
+out = Console()
+
+VERBOSE = typer.Option(0, "--verbose", "-v", count=True, help="More log output (-vv for debug).")
+QUIET = typer.Option(False, "--quiet", "-q", help="Only errors.")
+CONFIG = typer.Argument(..., exists=False, help="The run's TOML config (paths inside are relative to it).")
+
+
+def _logging(verbose: int, quiet: bool) -> None:
+    level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
+    os.environ["PRIORKIT_VERBOSE"] = str(verbose)
+
+
+def _fail(message: str, code: int = 1) -> None:
+    err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def _progress(quiet: bool, what: str) -> Progress:
+    return Progress(
+        TextColumn(f"[bold]{what}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+        console=err,
+        disable=quiet or not err.is_terminal,
+        transient=False,
+    )
+
+
+def _handles_errors(fn: Callable[..., None]) -> Callable[..., None]:
+    """Turn a PriorkitError raised by a command into one red line and exit code 1."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> None:
+        try:
+            fn(*args, **kwargs)
+        except PriorkitError as exc:
+            _fail(str(exc))
+
+    return wrapper
+
+
+def _load(config_path: Path) -> Any:
+    from priorkit.config import load_config
+
+    return load_config(config_path)
+
+
+@app.command()
+@_handles_errors
+def extract(
+    config: Path = CONFIG,
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Output folder for shards and manifest.json."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo every shard (default: skip finished ones)."),
+    format: Optional[list[str]] = typer.Option(None, "--format", "-f", help="parquet and/or mcap (overrides [output] format)."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (0 = one per core)."),
+    offline: bool = typer.Option(True, "--offline/--online", help="Read fetched data from the cache only (always true: extract never uses the network; run `priorkit fetch` first)."),
+    verbose: int = VERBOSE,
+    quiet: bool = QUIET,
+) -> None:
+    """Extract every configured log's priors into shards and a manifest (a rerun skips finished shards)."""
+    import dataclasses
+    import time
+
+    from priorkit.config import OutputConfig
+    from priorkit.executors import default_workers
+    from priorkit.pipeline import extract as run_extract
+
+    _logging(verbose, quiet)
+    if not offline:
+        _fail("extract never uses the network; run `priorkit fetch CONFIG` to fill the cache, then extract")
+    cfg = _load(config)
+    if format:
+        cfg = cfg.replace(output=dataclasses.replace(cfg.output, format=tuple(format)))
+        OutputConfig(format=cfg.output.format, frames_per_shard=cfg.output.frames_per_shard)
+    n_workers = default_workers() if workers == 0 else workers
+    start = time.perf_counter()
+    with _progress(quiet, "extract") as bar:
+        task = bar.add_task("frames", total=None, rate="")
+
+        def on_progress(done: int, total: int) -> None:
+            elapsed = max(time.perf_counter() - start, 1e-9)
+            bar.update(task, advance=done, total=total)
+            completed = bar.tasks[0].completed
+            bar.update(task, rate=f"{completed / elapsed:,.0f} frames/s")
+
+        report = run_extract(cfg, out_dir, overwrite=overwrite, workers=n_workers, progress=on_progress)
+    elapsed = time.perf_counter() - start
+    if not quiet:
+        out.print(
+            f"wrote {len(report.written)} shard file(s), {report.frames_written} frames in {elapsed:.2f} s; "
+            f"skipped {len(report.skipped)} finished shard(s); manifest: {out_dir / 'manifest.json'}",
+            highlight=False,
+        )
+    if report.failures:
+        for f in report.failures[1:]:
+            err.print(f"  also failed: {f['what']}: {f['error']}", highlight=False, soft_wrap=True)
+        first = report.failures[0]
+        _fail(f"{len(report.failures)} failure(s); first: {first['what']}: {first['error']}")
+
+
+@app.command()
+@_handles_errors
+def plan(config: Path = CONFIG, verbose: int = VERBOSE, quiet: bool = QUIET,
+         as_json: bool = typer.Option(False, "--json", help="One JSON object per log (JSON lines).")) -> None:
+    """Show what extract would do: frames, CRS, bbox, coverage, tiles needed and cached, requests fetch would send."""
+    from priorkit.pipeline import plan as run_plan
+
+    _logging(verbose, quiet)
+    cfg = _load(config)
+    entries = run_plan(cfg)
+    if as_json:
+        for e in entries:
+            out.print(json.dumps(e), highlight=False, soft_wrap=True)
+        return
+    for e in entries:
+        if "error" in e:
+            err.print(f"[red]log error:[/] {e['error']}", highlight=False)
+            continue
+        table = Table(title=f"log {e['log_id']}", show_header=False)
+        for key, value in e.items():
+            if key == "log_id":
+                continue
+            table.add_row(key, json.dumps(value) if isinstance(value, (dict, list)) else str(value))
+        out.print(table)
+    if any("error" in e for e in entries):
+        _fail("some logs cannot be read (see above)")
+
+
+@app.command()
+@_handles_errors
+def inspect(out_dir: Path = typer.Argument(..., help="An output folder of `priorkit extract`."),
+            as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+            verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
+    """Summarise shards: frames, logs, presence per prior with absence reasons, polylines per class, window, CRS."""
+    from priorkit.shards.summary import summarize
+
+    _logging(verbose, quiet)
+    s = summarize(out_dir)
+    if as_json:
+        out.print(json.dumps(s, indent=1), highlight=False, soft_wrap=True)
+        return
+    out.print(f"[bold]{s['dir']}[/]: {s['frames']} frames in {s['shards']} shard(s) ({', '.join(s['formats'])}), "
+              f"{len(s['logs'])} log(s); schema v{s['schema_version']}, priorkit {s['priorkit_version']}, "
+              f"config {s['config_hash'][:12]}", highlight=False)
+    t = Table(title="presence per prior")
+    t.add_column("prior")
+    t.add_column("frames")
+    for prior, counts in s["presence"].items():
+        t.add_row(prior, ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())))
+    out.print(t)
+    for key, title in (("sd_polylines_per_class", "SD polylines per class"), ("hd_polylines_per_class", "HD polylines per class"),
+                       ("gt_elements_per_class", "ground-truth elements per class")):
+        if s[key]:
+            out.print(f"{title}: " + ", ".join(f"{k} {v}" for k, v in s[key].items()), highlight=False)
+    out.print(f"SD present with no road in the window: {s['sd_frames_with_no_road']} frame(s)", highlight=False)
+    out.print(f"splits: {s['splits']}; frame sources: {s['frame_sources']}", highlight=False)
+    if s["window"]:
+        w = s["window"]
+        out.print(f"window: {w['length_m']} m x {w['width_m']} m at {w['resolution_m']} m/px "
+                  f"({w['height_px']} x {w['width_px']} px), {w['points_per_polyline']} points per polyline", highlight=False)
+    for log_id, crs in s["crs"].items():
+        out.print(f"CRS of {log_id}: {crs['name']} ({crs['crs']}, origin {crs['origin_x_m']:.3f}, {crs['origin_y_m']:.3f})",
+                  highlight=False)
+    for a in s["attribution"]:
+        out.print(f"attribution: {a}", highlight=False)
+    for f in s["failures"]:
+        err.print(f"[yellow]failure recorded:[/] {f['what']}: {f['error']}", highlight=False)
+
+
+@app.command()
+@_handles_errors
+def render(out_dir: Path = typer.Argument(..., help="An output folder of `priorkit extract`."),
+           frame: int = typer.Option(..., "--frame", "-n", help="frame_index of the frame within its log."),
+           image: Path = typer.Option(..., "--out", "-o", help="PNG file to write."),
+           log_id: Optional[str] = typer.Option(None, "--log", help="The log, where the folder holds several."),
+           scale: int = typer.Option(3, "--scale", help="Screen pixels per canvas pixel."),
+           verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
+    """Draw one frame: SD raster with SD polylines, HD prior and ground truth, satellite; ego at the centre, forward up."""
+    import cv2
+
+    from priorkit.config import EgoWindow
+    from priorkit.render import render_frame
+    from priorkit.shards.summary import find_frame
+
+    _logging(verbose, quiet)
+    record, md = find_frame(out_dir, frame, log_id)
+    w = md["window"]
+    window = EgoWindow(w["length_m"], w["width_m"], w["resolution_m"], w["points_per_polyline"])
+    picture = render_frame(record, window, scale=max(1, scale))
+    image.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(image), picture[..., ::-1]):
+        _fail(f"cannot write {image}; use a .png path in a writable folder")
+    if not quiet:
+        out.print(f"wrote {image} ({picture.shape[1]} x {picture.shape[0]} px)", highlight=False)
+
+
+def main() -> None:
+    """Console-script entry point: one line on stderr and exit 1 for any PriorkitError."""
+    try:
+        app()
+    except PriorkitError as exc:
+        err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        err.print("interrupted; finished shards are kept, rerun to finish the rest", highlight=False)
+        sys.exit(130)
+    except Exception as exc:  # pragma: no cover - a bug: say so in one line, details with -vv
+        if os.environ.get("PRIORKIT_VERBOSE", "0") not in ("", "0", "1"):
+            traceback.print_exc()
+        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {exc} (rerun with -vv for the traceback)",
+                  highlight=False, soft_wrap=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

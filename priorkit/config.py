@@ -369,7 +369,7 @@ def load_config(path: str | Path) -> RunConfig:
 def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig:
     """Build a :class:`RunConfig` from a parsed TOML table (paths relative to ``path``'s folder)."""
     where = str(path) if path is not None else "config"
-    base = path.parent if path is not None else Path.cwd()
+    base = path.parent.resolve() if path is not None else Path.cwd()
     unknown = sorted(set(raw) - set(_SECTIONS))
     if unknown:
         raise ConfigError(

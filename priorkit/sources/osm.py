@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import osmium
+import osmium.version
 import shapely
 
 from priorkit.errors import OsmError
@@ -231,7 +232,8 @@ class RoadNetwork:
     """Road ways in one log's metric CRS, indexed for window queries.
 
     ``coords``: [V, 2] float64 metres; ``offsets``: [N + 1]; ``sd_class``: [N] int8. The segment table
-    (``seg_start`` [S] coordinate index of each segment's first vertex, ``seg_class`` [S] int8) is cut
+    (``seg_start`` [S] coordinate index of each segment's first vertex, ``seg_parent`` [S] its way piece,
+    ``seg_class`` [S] int8) is cut
     into chunks of up to :data:`CHUNK_SEGMENTS` consecutive segments of one way; ``chunk_start`` /
     ``chunk_stop`` [C] are their segment ranges and ``tree`` indexes their bounding boxes.
     ``bounds_lonlat`` is the extract's coverage.
@@ -241,6 +243,7 @@ class RoadNetwork:
     offsets: np.ndarray
     sd_class: np.ndarray
     seg_start: np.ndarray
+    seg_parent: np.ndarray
     seg_class: np.ndarray
     chunk_start: np.ndarray
     chunk_stop: np.ndarray
@@ -306,6 +309,7 @@ def project_roads(roads: OsmRoads, crs: LogCRS) -> RoadNetwork:
         offsets=roads.offsets,
         sd_class=roads.sd_class,
         seg_start=seg_start,
+        seg_parent=seg_parent,
         seg_class=np.asarray(seg_class, dtype=np.int8),
         chunk_start=chunk_start,
         chunk_stop=chunk_stop,

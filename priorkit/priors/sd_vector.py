@@ -1,0 +1,104 @@
+"""The SD vector prior: OpenStreetMap roads near the ego, in the ego frame, clipped and resampled.
+
+Pure given its source (a :class:`~priorkit.sources.osm.RoadNetwork`). Per log, :func:`window_boxes`
+and one bulk index query give every frame's candidate chunks; per frame, :func:`frame_segments` moves
+those segments rigidly into the ego frame, and :func:`sd_vector_prior` clips them to the window and
+resamples every piece to P points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from priorkit.config import EgoWindow
+from priorkit.geometry.polylines import clip_segments_to_box, resample_pieces
+from priorkit.geometry.projection import LogCRS
+from priorkit.priors.base import Pose, VectorPrior
+from priorkit.sources.osm import RoadNetwork
+
+__all__ = ["EgoSegments", "window_boxes", "sd_coverage", "frame_segments", "sd_vector_prior", "OUTSIDE_COVERAGE"]
+
+OUTSIDE_COVERAGE = "outside OSM coverage"
+
+
+@dataclass(frozen=True)
+class EgoSegments:
+    """Road segments near one frame, unclipped, in its ego frame.
+
+    ``p0``, ``p1``: [S, 2] float64 metres; ``segment_id``: [S] int64 (consecutive along a way);
+    ``parent``: [S] int64 way piece; ``sd_class``: [S] int8.
+    """
+
+    p0: np.ndarray
+    p1: np.ndarray
+    segment_id: np.ndarray
+    parent: np.ndarray
+    sd_class: np.ndarray
+
+
+def window_corners_world(window: EgoWindow, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """The window's four corners for every pose, [F, 4, 2] metres in the log CRS."""
+    corners = window.corners_ego()  # [4, 2]
+    c, s = np.cos(yaw_rad)[:, None], np.sin(yaw_rad)[:, None]
+    wx = np.asarray(x_m)[:, None] + c * corners[None, :, 0] - s * corners[None, :, 1]
+    wy = np.asarray(y_m)[:, None] + s * corners[None, :, 0] + c * corners[None, :, 1]
+    return np.stack([wx, wy], axis=-1)
+
+
+def window_boxes(window: EgoWindow, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Axis-aligned bounding box of every pose's window, [F, 4] (min_x, min_y, max_x, max_y) metres."""
+    corners = window_corners_world(window, x_m, y_m, yaw_rad)
+    return np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)
+
+
+def sd_coverage(
+    bounds_lonlat: tuple[float, float, float, float],
+    window: EgoWindow,
+    crs: LogCRS,
+    x_m: np.ndarray,
+    y_m: np.ndarray,
+    yaw_rad: np.ndarray,
+) -> np.ndarray:
+    """Whether each pose's whole window lies inside the extract's coverage box, [F] bool.
+
+    A window that reaches past the extract's bounds would show missing roads as no roads, so its SD
+    prior is absent ("outside OSM coverage") rather than partial.
+    """
+    corners = window_corners_world(window, x_m, y_m, yaw_rad)
+    lon, lat = crs.to_lonlat(corners[..., 0], corners[..., 1])
+    min_lon, min_lat, max_lon, max_lat = bounds_lonlat
+    inside = (lon >= min_lon) & (lon <= max_lon) & (lat >= min_lat) & (lat <= max_lat)
+    return inside.all(axis=1)
+
+
+def frame_segments(network: RoadNetwork, chunks: np.ndarray, pose: Pose) -> EgoSegments:
+    """The segments of the given index chunks, moved rigidly into the pose's ego frame."""
+    seg = network.segments_of_chunks(chunks)
+    start = network.seg_start[seg]
+    c, s = np.cos(pose.yaw_rad), np.sin(pose.yaw_rad)
+    rot = np.array([[c, -s], [s, c]])  # ego = R^T (world - t)  <=>  row-vector form (world - t) @ R
+    t = np.array([pose.x_m, pose.y_m])
+    p0 = (network.coords[start] - t) @ rot
+    p1 = (network.coords[start + 1] - t) @ rot
+    return EgoSegments(p0=p0, p1=p1, segment_id=start, parent=network.seg_parent[seg], sd_class=network.seg_class[seg])
+
+
+def sd_vector_prior(segments: EgoSegments, window: EgoWindow, way_sd_class: np.ndarray) -> VectorPrior:
+    """Clip a frame's segments to the window and resample every piece to ``points_per_polyline`` points.
+
+    ``way_sd_class``: [N] int8 SD class of every way piece of the network (``RoadNetwork.sd_class``).
+
+    Returns a present prior, possibly with zero polylines (the window holds no road). Pieces keep their
+    way's SD class; a way that leaves and re-enters the window gives several polylines.
+    """
+    pieces = clip_segments_to_box(
+        segments.p0, segments.p1, segments.segment_id, segments.parent, window.half_length_m, window.half_width_m
+    )
+    p = window.points_per_polyline
+    if pieces.count == 0:
+        return VectorPrior(points=np.zeros((0, p, 2), np.float32), classes=np.zeros(0, np.int8))
+    points = resample_pieces(pieces.coords, pieces.offsets, p).astype(np.float32)
+    classes = np.asarray(way_sd_class, dtype=np.int8)[pieces.parent]
+    return VectorPrior(points=points, classes=classes)

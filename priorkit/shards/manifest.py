@@ -1,0 +1,117 @@
+"""The output folder's manifest: every finished shard with its frame count and sha256, and the config hash.
+
+The manifest is rewritten atomically after each shard, so a run killed half way leaves every completed
+shard listed; the rerun skips them. Which shard a frame goes to is a pure function of
+(log, frame_index): :func:`shard_name`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from priorkit.errors import ShardError
+from priorkit.shards.files import atomic_write_bytes
+
+__all__ = ["MANIFEST_NAME", "ShardEntry", "Manifest", "shard_index_of", "shard_stem", "load_manifest"]
+
+MANIFEST_NAME = "manifest.json"
+MANIFEST_VERSION = 1
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def shard_index_of(frame_index: int, frames_per_shard: int) -> int:
+    """The shard a frame belongs to within its log: ``frame_index // frames_per_shard``."""
+    return frame_index // frames_per_shard
+
+
+def shard_stem(log_id: str, shard_index: int) -> str:
+    """File stem of a log's shard: ``<log_id>-<shard_index:05d>`` (unsafe characters replaced by ``_``)."""
+    return f"{_UNSAFE.sub('_', log_id)}-{shard_index:05d}"
+
+
+@dataclass(frozen=True)
+class ShardEntry:
+    """One finished shard file."""
+
+    name: str
+    format: str
+    log_id: str
+    shard_index: int
+    frames: int
+    sha256: str
+    bytes: int
+    first_frame_index: int
+    last_frame_index: int
+
+
+@dataclass
+class Manifest:
+    """The manifest of an output folder (mutable while a run adds shards; saved atomically)."""
+
+    config_hash: str
+    priorkit_version: str
+    schema_version: str
+    shards: dict[str, ShardEntry] = field(default_factory=dict)
+    logs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    failures: list[dict[str, str]] = field(default_factory=list)
+    created_utc: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+
+    def add(self, entry: ShardEntry) -> None:
+        """Record a finished shard (replacing an older entry of the same name)."""
+        self.shards[entry.name] = entry
+
+    def to_json(self) -> dict[str, Any]:
+        """The manifest as JSON (shards sorted by name)."""
+        return {
+            "manifest_version": MANIFEST_VERSION,
+            "priorkit_version": self.priorkit_version,
+            "schema_version": self.schema_version,
+            "config_hash": self.config_hash,
+            "created_utc": self.created_utc,
+            "updated_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "frames": sum(e.frames for e in self.shards.values() if e.format == "parquet")
+            or sum(e.frames for e in self.shards.values()),
+            "shards": [asdict(self.shards[k]) for k in sorted(self.shards)],
+            "logs": self.logs,
+            "failures": self.failures,
+        }
+
+    def save(self, out_dir: Path) -> None:
+        """Write ``manifest.json`` atomically."""
+        atomic_write_bytes(out_dir / MANIFEST_NAME, (json.dumps(self.to_json(), indent=1) + "\n").encode())
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "Manifest":
+        """Inverse of :meth:`to_json`."""
+        shards = {s["name"]: ShardEntry(**s) for s in data.get("shards", [])}
+        return cls(
+            config_hash=data["config_hash"],
+            priorkit_version=data["priorkit_version"],
+            schema_version=data["schema_version"],
+            shards=shards,
+            logs=dict(data.get("logs", {})),
+            failures=list(data.get("failures", [])),
+            created_utc=data.get("created_utc", ""),
+        )
+
+
+def load_manifest(path: Path) -> Manifest:
+    """Read a manifest (``path`` is the file or its folder).
+
+    Raises:
+        ShardError: missing or unreadable manifest.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / MANIFEST_NAME
+    if not path.exists():
+        raise ShardError(f"{path} does not exist; is {path.parent} a priorkit output folder (`priorkit extract --out`)?")
+    try:
+        return Manifest.from_json(json.loads(path.read_text(encoding="utf-8")))
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ShardError(f"manifest {path} is corrupt ({exc}); rerun `priorkit extract` with --overwrite") from None

@@ -1,0 +1,55 @@
+"""Parquet shards: one row per frame, schema v1, priorkit metadata in the Arrow key-value metadata."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from priorkit.errors import ShardError
+from priorkit.shards.files import commit_temporary, temporary_path
+from priorkit.shards.schema import read_metadata
+
+__all__ = ["write_parquet_shard", "read_parquet_shard", "ROW_GROUP_FRAMES"]
+
+#: Frames per Parquet row group: the unit of random access for the Dataset.
+ROW_GROUP_FRAMES = 64
+
+
+def write_parquet_shard(table: pa.Table, path: Path, row_group_frames: int = ROW_GROUP_FRAMES) -> None:
+    """Write a shard atomically (temporary name, then rename), zstd-compressed.
+
+    Image columns are stored without dictionary encoding (they are already compressed).
+    """
+    tmp = temporary_path(path)
+    try:
+        pq.write_table(
+            table,
+            tmp,
+            row_group_size=row_group_frames,
+            compression="zstd",
+            use_dictionary=["log_id", "frame_source", "split"],
+            write_statistics=["log_id", "frame_index", "timestamp_ns"],
+        )
+        commit_temporary(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_parquet_shard(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
+    """Read a shard and its version-checked priorkit metadata.
+
+    Raises:
+        ShardError: the file is missing, truncated or not Parquet.
+        SchemaError: it is not a priorkit shard or has another major schema version.
+    """
+    try:
+        pf = pq.ParquetFile(path)
+        md = read_metadata(pf.schema_arrow, str(path))
+        table = pf.read(columns=columns)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise ShardError(f"shard {path} cannot be read ({exc}); run `priorkit validate` on its folder") from None
+    return table, md

@@ -1,0 +1,131 @@
+"""Summaries of an output folder (``priorkit inspect``) and lookup of one frame (``priorkit render``)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from priorkit.errors import ShardError
+from priorkit.shards.manifest import load_manifest
+from priorkit.shards.parquet import read_parquet_shard
+from priorkit.shards.schema import PRESENCE_FIELDS, FrameRecord, read_metadata, table_to_records
+
+__all__ = ["summarize", "find_frame"]
+
+_SUMMARY_COLUMNS = ["log_id", "frame_source", "split", "sd_class", "hd_class", "gt_class", "present", "absent_reason"]
+
+
+def _parquet_shards(out_dir: Path) -> list[Path]:
+    manifest = load_manifest(out_dir)
+    names = sorted(n for n, e in manifest.shards.items() if e.format == "parquet")
+    return [out_dir / n for n in names]
+
+
+def _class_counts(column: pa.ChunkedArray) -> dict[int, int]:
+    flat = pc.list_flatten(column).to_numpy(zero_copy_only=False).astype(np.int64)
+    return {k: int(v) for k, v in enumerate(np.bincount(flat)) if v}
+
+
+def summarize(out_dir: str | Path) -> dict[str, Any]:
+    """Frames, logs, presence per prior with absence reasons, polylines per class, window, CRS, versions.
+
+    Reads the Parquet shards listed in the manifest (only the small columns).
+    """
+    out_dir = Path(out_dir)
+    manifest = load_manifest(out_dir)
+    shards = _parquet_shards(out_dir)
+    presence: dict[str, Counter[str]] = {p: Counter() for p in PRESENCE_FIELDS}
+    sd_classes: Counter[int] = Counter()
+    element_classes: dict[str, Counter[int]] = {"hd": Counter(), "gt": Counter()}
+    splits: Counter[str] = Counter()
+    sources: Counter[str] = Counter()
+    logs: Counter[str] = Counter()
+    metadata: dict[str, Any] = {}
+    crs: dict[str, Any] = {}
+    zero_sd = 0
+    for path in shards:
+        table, md = read_parquet_shard(path, columns=_SUMMARY_COLUMNS)
+        metadata = metadata or md
+        crs[md["log_id"]] = md["crs"]
+        logs.update(table.column("log_id").to_pylist())
+        splits.update(str(s) for s in table.column("split").to_pylist())
+        sources.update(table.column("frame_source").to_pylist())
+        present = table.column("present")
+        reasons = table.column("absent_reason")
+        for p in PRESENCE_FIELDS:
+            flags = pc.struct_field(present, p).to_pylist()
+            why = pc.struct_field(reasons, p).to_pylist()
+            for f, r in zip(flags, why):
+                presence[p]["present" if f else f"absent: {r}"] += 1
+        sd_classes.update(_class_counts(table.column("sd_class")))
+        sd_present = np.asarray(pc.struct_field(present, "sd").to_pylist(), dtype=bool)
+        sd_counts = pc.list_value_length(table.column("sd_class")).to_numpy(zero_copy_only=False)
+        zero_sd += int((sd_present & (sd_counts == 0)).sum())
+        for name in ("hd", "gt"):
+            element_classes[name].update(_class_counts(table.column(f"{name}_class")))
+    sd_names = metadata.get("sd_classes", {}).get("names", [])
+    el_names = metadata.get("element_classes", {}).get("names", [])
+    return {
+        "dir": str(out_dir),
+        "frames": sum(logs.values()),
+        "logs": dict(logs),
+        "shards": len(shards),
+        "formats": sorted({e.format for e in manifest.shards.values()}),
+        "schema_version": manifest.schema_version,
+        "priorkit_version": manifest.priorkit_version,
+        "config_hash": manifest.config_hash,
+        "splits": dict(splits),
+        "frame_sources": dict(sources),
+        "presence": {p: dict(c) for p, c in presence.items()},
+        "sd_frames_with_no_road": zero_sd,
+        "sd_polylines_per_class": {sd_names[k] if k < len(sd_names) else str(k): v for k, v in sorted(sd_classes.items())},
+        "hd_polylines_per_class": {
+            el_names[k] if k < len(el_names) else str(k): v for k, v in sorted(element_classes["hd"].items())
+        },
+        "gt_elements_per_class": {
+            el_names[k] if k < len(el_names) else str(k): v for k, v in sorted(element_classes["gt"].items())
+        },
+        "window": metadata.get("window"),
+        "crs": crs,
+        "sources": metadata.get("sources"),
+        "attribution": metadata.get("attribution", []),
+        "failures": manifest.failures,
+    }
+
+
+def find_frame(out_dir: str | Path, frame_index: int, log_id: str | None = None) -> tuple[FrameRecord, dict[str, Any]]:
+    """The record (and shard metadata) of one frame, by ``frame_index`` within its log.
+
+    Raises:
+        ShardError: no such frame, or several logs hold one and ``log_id`` was not given.
+    """
+    out_dir = Path(out_dir)
+    manifest = load_manifest(out_dir)
+    log_ids = sorted({e.log_id for e in manifest.shards.values()})
+    if log_id is None:
+        if len(log_ids) > 1:
+            raise ShardError(
+                f"{out_dir} holds {len(log_ids)} logs; pass --log with one of: {', '.join(log_ids[:10])}"
+                + (" ..." if len(log_ids) > 10 else "")
+            )
+        log_id = log_ids[0] if log_ids else None
+    for name, entry in sorted(manifest.shards.items()):
+        if entry.format != "parquet" or entry.log_id != log_id:
+            continue
+        if entry.first_frame_index <= frame_index <= entry.last_frame_index:
+            path = out_dir / name
+            pf = pq.ParquetFile(path)
+            md = read_metadata(pf.schema_arrow, str(path))
+            table = pf.read()
+            mask = pc.equal(table.column("frame_index"), pa.scalar(frame_index, pa.int32()))
+            rows = table.filter(mask)
+            if rows.num_rows:
+                enc = (md.get("sources", {}).get("satellite", {}) or {}).get("encoding")
+                return table_to_records(rows, enc)[0], md
+    raise ShardError(f"{out_dir}: log {log_id} has no frame {frame_index}; `priorkit inspect {out_dir}` lists the frames")
