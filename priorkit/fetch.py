@@ -387,7 +387,7 @@ def _run_fetch(
                 return "failed", redact(str(exc), token)
             cache.put(z, x, y, body)
             return "done", ""
-        return "failed", f"gave up after {cfg.max_retries + 1} attempts: {last}"
+        return "failed", f"gave up after {cfg.max_retries + 1} attempt(s): {last}"
 
     total = len(todo)
     done = not_found = cancelled = finished = 0

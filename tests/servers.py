@@ -64,6 +64,9 @@ class _Base:
         self.log: list[tuple[str, dict[str, str], float]] = []
         self.retry_after = "1"
         self.stall_s = 2.0
+        self.delay_s = 0.0  # added to every normal answer (to observe concurrency)
+        self.in_flight = 0
+        self.max_in_flight = 0
         self._lock = threading.Lock()
         self._closing = threading.Event()
         owner = self
@@ -75,11 +78,11 @@ class _Base:
                 pass
 
             def do_GET(self) -> None:
-                owner._handle(self, b"")
+                owner._track(self, b"")
 
             def do_POST(self) -> None:
                 n = int(self.headers.get("Content-Length") or 0)
-                owner._handle(self, self.rfile.read(n))
+                owner._track(self, self.rfile.read(n))
 
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.httpd.daemon_threads = True
@@ -159,6 +162,16 @@ class _Base:
         else:  # pragma: no cover - a typo in a test
             raise ValueError(f"unknown fault {fault!r}")
 
+    def _track(self, h: BaseHTTPRequestHandler, body: bytes) -> None:
+        with self._lock:
+            self.in_flight += 1
+            self.max_in_flight = max(self.max_in_flight, self.in_flight)
+        try:
+            self._handle(h, body)
+        finally:
+            with self._lock:
+                self.in_flight -= 1
+
     def _handle(self, h: BaseHTTPRequestHandler, body: bytes) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
 
@@ -206,6 +219,8 @@ class TileServer(_Base):
         if fault is not None:
             self._fault(h, fault, good, "image/png")
             return
+        if self.delay_s:
+            self._closing.wait(self.delay_s)
         self._send(h, 200, good(), "image/png")
 
 

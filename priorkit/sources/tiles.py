@@ -157,7 +157,9 @@ class TileSpec:
         )
 
 
-_SECRET_QUERY = re.compile(r"(?:^|[?&])(access_token|token|api_key|apikey|key)=([^&#]*)", re.IGNORECASE)
+_SECRET_QUERY = re.compile(
+    r"(?:^|[?&])(access_token|token|api_key|apikey|key)=([A-Za-z0-9._~%+{}-]*)", re.IGNORECASE
+)
 
 
 def parse_tile_source(tiles: str, tile_size_px: int = 512, base_dir: Path | None = None) -> TileSpec:
