@@ -9,7 +9,7 @@ Per frame (the design's Satellite convention):
    (HTTP sources) or the local MBTiles / folder, never from the network. A tile not cached makes the prior
    absent ("tile not cached"); a tile the server answered 404 for, or that a local source lacks, makes it
    absent ("no imagery coverage").
-4. The tiles are stitched into a mosaic (only the region the window touches), and ONE ``cv2.warpAffine``
+4. The tiles are stitched into a mosaic (kept for the next frames: a drive reuses it), and ONE ``cv2.warpAffine``
    fitted to the corners' positions in the mosaic (with OpenCV's half-pixel shift) produces the
    H x W canvas. Decoded tiles are kept in an LRU cache across frames.
 5. The canvas is encoded as JPEG (``jpeg_quality``) or PNG.
@@ -90,8 +90,8 @@ def frame_zoom(window: EgoWindow, tile_size_px: int, corner_lat_deg: np.ndarray)
 class SatellitePrior:
     """Cuts each frame's ego window out of cached raster tiles (see the module docstring).
 
-    Build it with :meth:`for_log`; it is picklable (a worker reopens its tile reader; the LRU starts
-    empty). ``interpolation``: an OpenCV flag (``cv2.INTER_LINEAR`` by default; tests use
+    Build it with :meth:`for_log`; it is picklable (a worker reopens its tile reader; the LRUs start
+    empty). Not thread-safe: use one instance per worker thread or process. ``interpolation``: an OpenCV flag (``cv2.INTER_LINEAR`` by default; tests use
     ``cv2.INTER_NEAREST``). ``lru_tiles``: decoded tiles kept across frames.
     """
 
@@ -115,6 +115,8 @@ class SatellitePrior:
         self.lru_tiles = max(4, int(lru_tiles))
         self._reader = open_tile_reader(self.spec, self.cache_dir)
         self._lru: OrderedDict[tuple[int, int, int], np.ndarray | str] = OrderedDict()
+        self._mosaics: OrderedDict[tuple[int, int, int, int, int], np.ndarray] = OrderedDict()
+        self.lru_mosaics = 4
         self._zooms: set[int] = set()
         self._setup()
 
@@ -125,6 +127,8 @@ class SatellitePrior:
         a = np.concatenate([uv, np.ones((4, 1))], axis=1)
         self._pinv = np.linalg.pinv(a)  # [3, 4]: affine = (pinv @ dst).T, least squares over the corners
         self._corners = w.corners_ego()
+        self._px = np.ascontiguousarray(self._corners[:, 0])
+        self._py = np.ascontiguousarray(self._corners[:, 1])
         if self.cfg.encoding == "jpeg":
             self._ext, self._params = ".jpg", [cv2.IMWRITE_JPEG_QUALITY, int(self.cfg.jpeg_quality)]
         else:
@@ -133,6 +137,7 @@ class SatellitePrior:
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_lru"] = OrderedDict()
+        state["_mosaics"] = OrderedDict()
         return state
 
     @classmethod
@@ -168,55 +173,69 @@ class SatellitePrior:
             lru.popitem(last=False)
         return value
 
+    def _mosaic(self, z: int, x0: int, y0: int, x1: int, y1: int) -> np.ndarray | str:
+        """The tiles of an inclusive range stitched into one array (kept for the next frames), or a reason."""
+        key = (z, x0, y0, x1, y1)
+        lru = self._mosaics
+        hit = lru.get(key)
+        if hit is not None:
+            lru.move_to_end(key)
+            return hit
+        ts = self.spec.tile_size_px
+        arrays = []
+        for k in tiles_in_range(z, x0, y0, x1, y1):
+            t = self._tile(k)
+            if isinstance(t, str):
+                return t
+            arrays.append(t)
+        nx = x1 - x0 + 1
+        src = np.empty(((y1 - y0 + 1) * ts, nx * ts, 3), dtype=np.uint8)
+        for i, t in enumerate(arrays):
+            r, c = divmod(i, nx)
+            src[r * ts : (r + 1) * ts, c * ts : (c + 1) * ts] = t
+        lru[key] = src
+        if len(lru) > self.lru_mosaics:
+            lru.popitem(last=False)
+        return src
+
     def render(self, pose: Pose) -> np.ndarray | Absent:
         """The frame's canvas as an RGB uint8 array [H, W, 3], or :class:`Absent`."""
         out = self._render_bgr(pose)
         return out if isinstance(out, Absent) else np.ascontiguousarray(out[..., ::-1])
 
     def _render_bgr(self, pose: Pose) -> np.ndarray | Absent:
+        # The per-frame hot path: the same math as geometry.tiles (lonlat_to_global_px, tile_range with
+        # a 1 px margin, affine_fit), inlined on four points to keep Python overhead low.
         c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
-        p = self._corners
-        cx = pose.x_m + c * p[:, 0] - s * p[:, 1]
-        cy = pose.y_m + s * p[:, 0] + c * p[:, 1]
-        lon, lat = self.crs.to_lonlat(cx, cy)
-        lat_mean = float(np.mean(lat))
+        px, py = self._px, self._py
+        lon, lat = self.crs.to_lonlat(pose.x_m + c * px - s * py, pose.y_m + s * px + c * py)
+        la = lat.tolist()
+        lat_mean = (la[0] + la[1] + la[2] + la[3]) / 4.0
         if not abs(lat_mean) < MAX_LAT_DEG - 0.01:
             return Absent(REASON_OUTSIDE)
         ts = self.spec.tile_size_px
         z = choose_zoom(lat_mean, self.window.resolution_m, ts)
         self._zooms.add(z)
-        gx, gy = lonlat_to_global_px(lon, lat, z, ts)
-        x0, y0, x1, y1 = tile_range(gx, gy, z, ts, margin_px=1.0)
-        keys = tiles_in_range(z, x0, y0, x1, y1)
-        arrays = []
-        for key in keys:
-            t = self._tile(key)
+        world = ts * float(1 << z)
+        gx = (lon + 180.0) * (world / 360.0)
+        gy = (1.0 - np.arcsinh(np.tan(np.radians(lat))) / math.pi) * (world / 2.0)
+        gxl, gyl = gx.tolist(), gy.tolist()
+        x0 = math.floor((min(gxl) - 1.0) / ts)
+        x1 = math.floor((max(gxl) + 1.0) / ts)
+        y0 = max(0, math.floor((min(gyl) - 1.0) / ts))
+        y1 = min((1 << z) - 1, math.floor((max(gyl) + 1.0) / ts))
+        if x0 == x1 and y0 == y1:
+            t = self._tile((z, x0 % (1 << z), y0))
             if isinstance(t, str):
                 return Absent(t)
-            arrays.append(t)
-        if len(arrays) == 1:
-            src, ox, oy = arrays[0], x0 * ts, y0 * ts
+            src = t
         else:
-            # Only the region the window touches (plus a pixel for interpolation), copied from each tile.
-            rx0 = max(x0 * ts, math.floor(float(gx.min())) - 1)
-            rx1 = min((x1 + 1) * ts, math.floor(float(gx.max())) + 2)
-            ry0 = max(y0 * ts, math.floor(float(gy.min())) - 1)
-            ry1 = min((y1 + 1) * ts, math.floor(float(gy.max())) + 2)
-            src = np.empty((ry1 - ry0, rx1 - rx0, 3), dtype=np.uint8)
-            i = 0
-            for ty in range(y0, y1 + 1):
-                for tx in range(x0, x1 + 1):
-                    t = arrays[i]
-                    i += 1
-                    ax0, ax1 = max(rx0, tx * ts), min(rx1, (tx + 1) * ts)
-                    ay0, ay1 = max(ry0, ty * ts), min(ry1, (ty + 1) * ts)
-                    if ax0 >= ax1 or ay0 >= ay1:
-                        continue
-                    src[ay0 - ry0 : ay1 - ry0, ax0 - rx0 : ax1 - rx0] = t[
-                        ay0 - ty * ts : ay1 - ty * ts, ax0 - tx * ts : ax1 - tx * ts
-                    ]
-            ox, oy = rx0, ry0
-        dst = np.stack([gx - (ox + 0.5), gy - (oy + 0.5)], axis=1)  # OpenCV coordinates in the mosaic
+            src = self._mosaic(z, x0, y0, x1, y1)
+            if isinstance(src, str):
+                return Absent(src)
+        dst = np.empty((4, 2), dtype=np.float64)
+        dst[:, 0] = gx - (x0 * ts + 0.5)  # OpenCV coordinates in the mosaic: pixel centres at integers
+        dst[:, 1] = gy - (y0 * ts + 0.5)
         m = (self._pinv @ dst).T
         return cv2.warpAffine(
             src, m, self._size, flags=self.interpolation | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
