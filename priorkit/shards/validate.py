@@ -1,0 +1,224 @@
+"""``priorkit validate DIR``: every shard of an output folder against its manifest and the schema.
+
+For each shard the manifest lists: the file exists, has the recorded size and sha256, opens as its
+format, carries priorkit metadata of a readable schema version for the manifest's log, has every column
+of schema v1 with its type, decodes completely (every Parquet page, every MCAP chunk with its CRC), and
+holds the recorded frame count and frame range. Files in the folder that the manifest does not list are
+foreign (or leftovers of a killed run). Extraction failures recorded in the manifest are problems too.
+
+Each :class:`Problem` names the file and says what to do; :attr:`ValidationReport.ok` is true only when
+there is none.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from priorkit.errors import PriorkitError, SchemaError
+from priorkit.shards.files import sha256_of_file
+from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, load_manifest
+from priorkit.shards.schema import arrow_schema, check_version, read_metadata
+
+__all__ = ["Problem", "ValidationReport", "validate_dir", "PROBLEM_KINDS"]
+
+#: The kinds of problem, in the order they are reported.
+PROBLEM_KINDS = ("manifest", "failure", "missing", "corrupt", "schema", "mismatch", "foreign", "leftover")
+_TEMPORARY = re.compile(r"^\..+\.tmp-\d+$")
+_FORMATS = ("parquet", "mcap")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing wrong in an output folder: the file (or manifest item) it concerns, and what to do."""
+
+    path: str
+    kind: str
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.path}: [{self.kind}] {self.message}"
+
+
+@dataclass
+class ValidationReport:
+    """The outcome of :func:`validate_dir`."""
+
+    out_dir: Path
+    problems: list[Problem] = field(default_factory=list)
+    shards_checked: int = 0
+    frames_checked: int = 0
+
+    @property
+    def ok(self) -> bool:
+        """True when the folder has no problem."""
+        return not self.problems
+
+    def add(self, path: Path | str, kind: str, message: str) -> None:
+        """Record a problem."""
+        self.problems.append(Problem(str(path), kind, message))
+
+    def lines(self) -> list[str]:
+        """One line per problem, then a summary line."""
+        return [str(p) for p in self.problems] + [self.summary()]
+
+    def summary(self) -> str:
+        """``N shard(s), F frame(s) checked: ok`` or ``...: K problem(s)``."""
+        head = f"{self.out_dir}: {self.shards_checked} shard(s), {self.frames_checked} frame(s) checked"
+        return f"{head}: ok" if self.ok else f"{head}: {len(self.problems)} problem(s)"
+
+
+def _rewrite_hint(out_dir: Path) -> str:
+    return f"delete it and rerun `priorkit extract CONFIG --out {out_dir}` to rewrite it"
+
+
+def _check_table(report: ValidationReport, path: Path, entry: ShardEntry, table: pa.Table, md: dict[str, Any]) -> None:
+    """Schema columns, log, frame count and frame range of a decoded shard."""
+    out_dir = path.parent
+    try:
+        p = int(md["window"]["points_per_polyline"])
+    except (KeyError, TypeError, ValueError):
+        report.add(path, "schema", f"its priorkit metadata has no window.points_per_polyline; {_rewrite_hint(out_dir)}")
+        return
+    expected = arrow_schema(p)
+    bad = []
+    for f in expected:
+        if f.name not in table.schema.names:
+            bad.append(f"column {f.name!r} is missing")
+        elif not table.schema.field(f.name).type.equals(f.type):
+            bad.append(f"column {f.name!r} is {table.schema.field(f.name).type}, not {f.type}")
+    if bad:
+        report.add(path, "schema", f"not schema v1 ({'; '.join(bad)}); {_rewrite_hint(out_dir)}")
+        return
+    if md.get("log_id") != entry.log_id:
+        report.add(
+            path, "mismatch", f"its metadata says log {md.get('log_id')!r}, the manifest {entry.log_id!r}; "
+            f"{_rewrite_hint(out_dir)}"
+        )
+    if table.num_rows != entry.frames:
+        report.add(
+            path, "mismatch", f"holds {table.num_rows} frames, the manifest says {entry.frames}; {_rewrite_hint(out_dir)}"
+        )
+    if table.num_rows:
+        fi = table.column("frame_index")
+        lo, hi = pc.min(fi).as_py(), pc.max(fi).as_py()
+        if (lo, hi) != (entry.first_frame_index, entry.last_frame_index):
+            report.add(
+                path, "mismatch", f"holds frames {lo}..{hi}, the manifest says "
+                f"{entry.first_frame_index}..{entry.last_frame_index}; {_rewrite_hint(out_dir)}"
+            )
+        logs = set(pc.unique(table.column("log_id")).to_pylist())
+        if logs != {entry.log_id}:
+            report.add(path, "mismatch", f"holds frames of logs {sorted(logs)}, not only {entry.log_id!r}; "
+                       f"{_rewrite_hint(out_dir)}")
+    report.frames_checked += table.num_rows
+
+
+def _decode(path: Path, fmt: str) -> tuple[pa.Table, dict[str, Any]]:
+    """Read a shard completely (every page / chunk), version-checked."""
+    if fmt == "parquet":
+        import pyarrow.parquet as pq
+
+        pf = pq.ParquetFile(path)
+        md = read_metadata(pf.schema_arrow, str(path))
+        return pf.read(), md
+    from priorkit.shards.mcap import read_mcap_shard
+
+    return read_mcap_shard(path)
+
+
+def _check_shard(report: ValidationReport, out_dir: Path, entry: ShardEntry, deep: bool) -> None:
+    path = out_dir / entry.name
+    if "/" in entry.name or "\\" in entry.name or entry.name.startswith("."):
+        report.add(entry.name, "manifest", f"manifest entry names a file outside {out_dir}; rerun `priorkit extract --overwrite`")
+        return
+    if entry.format not in _FORMATS or not entry.name.endswith(f".{entry.format}"):
+        report.add(path, "manifest", f"manifest entry has format {entry.format!r}; rerun `priorkit extract --overwrite`")
+        return
+    if not path.is_file():
+        report.add(path, "missing", f"listed in the manifest but not on disk; rerun `priorkit extract CONFIG --out {out_dir}` "
+                   "with the same config to rewrite it")
+        return
+    report.shards_checked += 1
+    size = path.stat().st_size
+    if size != entry.bytes:
+        what = "truncated" if size < entry.bytes else "longer than written"
+        report.add(path, "corrupt", f"{what}: {size} bytes, the manifest says {entry.bytes}; {_rewrite_hint(out_dir)}")
+    elif sha256_of_file(path) != entry.sha256:
+        report.add(path, "corrupt", f"its sha256 does not match the manifest (damaged or modified); {_rewrite_hint(out_dir)}")
+    if not deep:
+        return
+    try:
+        table, md = _decode(path, entry.format)
+    except SchemaError as exc:
+        report.add(path, "schema", f"{exc}")
+        return
+    except Exception as exc:  # a damaged file can make the Parquet / MCAP readers raise anything
+        detail = str(exc).split("; run `priorkit validate")[0]
+        report.add(path, "corrupt", f"cannot be decoded ({type(exc).__name__}: {detail}); {_rewrite_hint(out_dir)}")
+        return
+    _check_table(report, path, entry, table, md)
+
+
+def _check_foreign(report: ValidationReport, out_dir: Path, manifest: Manifest) -> None:
+    listed = set(manifest.shards)
+    for child in sorted(out_dir.iterdir()):
+        if child.name == MANIFEST_NAME or child.name in listed:
+            continue
+        if _TEMPORARY.match(child.name):
+            report.add(child, "leftover", "an unfinished temporary file of a killed run; delete it "
+                       "(the next `priorkit extract` into this folder also removes it)")
+        elif child.is_dir():
+            report.add(child, "foreign", "a folder priorkit did not write; move it out of the output folder")
+        else:
+            report.add(child, "foreign", "not listed in the manifest (not written by this run, or its entry was "
+                       "lost); move it out of the folder, or rerun `priorkit extract --overwrite`")
+
+
+def validate_dir(out_dir: str | Path, *, deep: bool = True) -> ValidationReport:
+    """Check every shard of ``out_dir`` against the manifest and the schema; list every problem.
+
+    ``deep``: decode every shard completely (every Parquet page, every MCAP chunk and its CRC) and check
+    its columns, frame count and frame range; without it only presence, size and sha256 are checked.
+    Never raises for a problem in the folder: it is reported.
+    """
+    out_dir = Path(out_dir)
+    report = ValidationReport(out_dir)
+    if not out_dir.is_dir():
+        report.add(out_dir, "missing", "no such folder; pass the --out folder of `priorkit extract`")
+        return report
+    try:
+        manifest = load_manifest(out_dir)
+    except PriorkitError as exc:
+        report.add(out_dir / MANIFEST_NAME, "manifest", str(exc))
+        return report
+    try:
+        check_version(manifest.schema_version, str(out_dir / MANIFEST_NAME))
+    except SchemaError as exc:
+        report.add(out_dir / MANIFEST_NAME, "schema", str(exc))
+    for failure in manifest.failures:
+        report.add(
+            failure.get("what", "?"), "failure", f"extraction failed: {failure.get('error', '?')}; fix the cause "
+            f"and rerun `priorkit extract CONFIG --out {out_dir}` (finished shards are kept)"
+        )
+    by_stem: dict[str, list[ShardEntry]] = {}
+    for name in sorted(manifest.shards):
+        entry = manifest.shards[name]
+        if entry.name != name:
+            report.add(name, "manifest", f"manifest key {name!r} lists file {entry.name!r}; rerun `priorkit extract --overwrite`")
+            continue
+        _check_shard(report, out_dir, entry, deep)
+        by_stem.setdefault(name.rsplit(".", 1)[0], []).append(entry)
+    for stem, entries in by_stem.items():
+        if len({e.frames for e in entries}) > 1:
+            counts = ", ".join(f"{e.name}: {e.frames}" for e in entries)
+            report.add(stem, "mismatch", f"its formats hold different frame counts ({counts}); {_rewrite_hint(out_dir)}")
+    _check_foreign(report, out_dir, manifest)
+    order = {k: i for i, k in enumerate(PROBLEM_KINDS)}
+    report.problems.sort(key=lambda p: order.get(p.kind, len(order)))
+    return report
