@@ -81,8 +81,7 @@ class RasterEncoder(nn.Module):
         """
         grid = self.config.grid
         b, _, c = bev.shape
-        ref = bev.transpose(1, 2).reshape(b, c, grid.height, grid.width)
-        streams = [bev.new_zeros(b, c, grid.height, grid.width) for _ in RASTER_SOURCES]
+        streams = [bev.new_zeros(()).expand(b, c, grid.height, grid.width) for _ in RASTER_SOURCES]
         se2 = [bev.new_zeros(b, 3) for _ in RASTER_SOURCES]
         idx = [torch.nonzero(present[:, s], as_tuple=False).squeeze(1) for s in range(len(RASTER_SOURCES))]
         counts = [int(i.numel()) for i in idx]
@@ -91,6 +90,7 @@ class RasterEncoder(nn.Module):
             ids = torch.cat([torch.full((n,), s, dtype=torch.long, device=bev.device)
                              for s, n in enumerate(counts)])
             feats = self.encode(images, ids)
+            ref = bev.transpose(1, 2).reshape(b, c, grid.height, grid.width)
             params = self.align(feats, torch.cat([ref[i] for i in idx], dim=0))
             warped = warp_feature_map(feats, params, grid)
             start = 0
@@ -100,5 +100,8 @@ class RasterEncoder(nn.Module):
                     se2[s] = se2[s].index_copy(0, i, params[start:start + n])
                 start += n
         tokens = [t.flatten(2).transpose(1, 2) for t in streams]  # [B, H·W, C]
+        if sum(counts) == 0:  # no raster in the batch: Z̄ = 0, gates not computed (reported as 0.5)
+            gates = bev.new_full((b, len(RASTER_SOURCES), c), 0.5)
+            return RasterOutput(tokens=tokens[0], present=present, se2=torch.stack(se2, 1), gates=gates)
         gated = self.gate(tokens[0], tokens[1], present)
         return RasterOutput(tokens=gated.fused, present=present, se2=torch.stack(se2, 1), gates=gated.gates)

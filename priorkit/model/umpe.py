@@ -175,19 +175,24 @@ class UMPE(nn.Module):
         b, device, dtype = x.shape[0], x.device, x.dtype
         present = present.to(device)
 
-        queries = self.cross_attention.project_queries(x)
         ys, has, se2, conf = {}, {}, {}, {}
+        queries: Tensor | None = None
         for i, src in enumerate(("hd", "sd")):
             enc, mask, se2[src], conf[src] = self._vector_source(src, batch, present[:, i], any_present[src],
                                                                  b, device, dtype)
             has[src] = mask.any(1) if mask.shape[1] else torch.zeros(b, dtype=torch.bool, device=device)
             if enc is None:
-                ys[src] = x.new_zeros(x.shape)
+                ys[src] = x.new_zeros(()).expand(x.shape)
             else:
+                queries = self.cross_attention.project_queries(x) if queries is None else queries
                 ys[src], _ = self.cross_attention.attend(queries, enc.tokens, enc.confidence, mask)
         vec_present = torch.stack([has["hd"], has["sd"]], 1)
-        vec = self.vector_gate(ys["hd"], ys["sd"], vec_present)
-        y_bar = x + vec.fused
+        # Skipping what every frame masks out anyway is exact (hard masking) and saves time.
+        if queries is not None:
+            vec = self.vector_gate(ys["hd"], ys["sd"], vec_present)
+            y_bar, vec_gates = x + vec.fused, vec.gates
+        else:  # no polyline in the batch: gates not computed (reported as 0.5)
+            y_bar, vec_gates = x, x.new_full((b, 2, cfg.channels), 0.5)
 
         ras_present = present[:, 2:4]
         sat = batch["satellite"] if "satellite" in batch else None
@@ -199,7 +204,10 @@ class UMPE(nn.Module):
             sat = blank if sat is None else sat
             sdr = blank if sdr is None else sdr
         ras = self.raster_encoder(x, sat.to(device), sdr.to(device), ras_present)
-        out = self.fusion(y_bar, ras.tokens, ras_present.any(1))
+        if bool(ras_present.any()):
+            out = self.fusion(y_bar, ras.tokens, ras_present.any(1))
+        else:
+            out = self.fusion.norm_y(y_bar)
 
         aux = {
             "se2_vector": se2_regulariser(torch.cat([se2["hd"], se2["sd"]]), torch.cat([has["hd"], has["sd"]]),
@@ -212,7 +220,7 @@ class UMPE(nn.Module):
             aux_loss=aux["se2_vector"] + aux["se2_raster"],
             aux=aux,
             se2={"hd": se2["hd"], "sd": se2["sd"], "satellite": ras.se2[:, 0], "sd_raster": ras.se2[:, 1]},
-            gates={"vector": vec.gates, "raster": ras.gates},
+            gates={"vector": vec_gates, "raster": ras.gates},
             confidence=conf,
             effective_present=torch.cat([vec_present, ras_present], 1),
         )
