@@ -15,9 +15,9 @@ Definitions (see docs/hd_map.md):
 - ped_crossing (class 1): each crossing's polygon ring ``edge1 + reversed(edge2)``, closed;
 - lane centrelines: the mean of the left and right boundaries resampled to one point per metre, in the
   direction of travel (Argoverse 2 lane segments are one-way);
-- road centrelines (for ``align``): for each non-intersection same-direction run of neighbouring lanes,
-  its left edge when an opposing lane shares it (kept once), otherwise (a one-way road) the midline
-  between its left and right edges.
+- road centrelines (for ``align``): for each non-intersection same-direction run of neighbouring vehicle
+  or bus lanes, its left edge when an opposing lane's left boundary runs along it (kept once), otherwise
+  (a one-way road) the midline between its left and right edges.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from priorkit.sources.hd_map import HdMap, rings_of
 __all__ = ["read_av2_map", "parse_av2_map"]
 
 _KEY_DECIMALS = 2  # boundaries / endpoints equal to the centimetre are the same
+_OPPOSING_TOL_M = 0.5  # an opposing lane's left boundary this close runs along ours
 
 
 def _xy(points: Any, path: Path, what: str) -> np.ndarray:
@@ -248,41 +249,80 @@ def _painted_dividers(lanes: dict[int, dict[str, Any]]) -> tuple[list[np.ndarray
 
 
 def _road_centrelines(lanes: dict[int, dict[str, Any]]) -> list[np.ndarray]:
-    """Road centrelines from same-direction runs of neighbouring non-intersection lanes."""
-    left_keys: dict[bytes, list[int]] = defaultdict(list)
-    for lid, lane in lanes.items():
-        left_keys[_key(lane["left"])].append(lid)
+    """Road centrelines from same-direction runs of neighbouring non-intersection vehicle / bus lanes.
+
+    A run's left edge is the road's centreline when an opposing lane's left boundary runs along it (within
+    :data:`_OPPOSING_TOL_M` over at least half its length; lane segments of the two directions need not
+    split at the same places); otherwise the road is one-way and its centreline is the midline between
+    the run's left and right edges. Bike lanes are left out (OSM maps the carriageway). Overlapping
+    results are kept once.
+    """
+    road = {lid: lane for lid, lane in lanes.items() if not lane["is_intersection"] and lane["lane_type"] != "BIKE"}
+    ids = list(road)
+    if not ids:
+        return []
+    left_lines = np.array([shapely.LineString(road[i]["left"]) for i in ids], dtype=object)
+    tree = shapely.STRtree(left_lines)
 
     def same_dir(a: dict[str, Any], b_id: Any, side: str) -> bool:
-        b = lanes.get(b_id) if b_id is not None else None
+        b = road.get(b_id) if b_id is not None else None
         if b is None:
             return False
         other = "right" if side == "left" else "left"
         return _key(a[side]) == _key(b[other])
 
-    out: list[np.ndarray] = []
-    seen: set[bytes] = set()
-    for lid, lane in lanes.items():
-        if lane["is_intersection"]:
-            continue
+    def has_opposing(k: int) -> bool:
+        left = road[ids[k]]["left"]
+        cand = tree.query(left_lines[k], predicate="dwithin", distance=_OPPOSING_TOL_M)
+        direction = left[-1] - left[0]
+        cand = [c for c in cand.tolist() if c != k and float(np.dot(road[ids[c]]["left"][-1] - road[ids[c]]["left"][0], direction)) < 0]
+        if not cand:
+            return False
+        pts = shapely.points(_resample(left, max(2, int(math.ceil(_length(left))) + 1)))
+        near = shapely.distance(pts[:, None], left_lines[np.asarray(cand)][None, :]).min(axis=1) < _OPPOSING_TOL_M
+        return bool(near.mean() >= 0.5)
+
+    candidates: list[np.ndarray] = []
+    for k, lid in enumerate(ids):
+        lane = road[lid]
         if same_dir(lane, lane["left_neighbor"], "left"):
             continue  # not the leftmost lane of its run
-        k = _key(lane["left"])
-        opposing = [o for o in left_keys[k] if o != lid]
-        if opposing:
-            if k not in seen:
-                seen.add(k)
-                out.append(lane["left"])
+        if has_opposing(k):
+            candidates.append(lane["left"])
             continue
-        # One-way road: midline between the run's left edge and its rightmost lane's right edge.
         right_lane, hops = lane, 0
         while same_dir(right_lane, right_lane["right_neighbor"], "right") and hops < 16:
-            right_lane = lanes[right_lane["right_neighbor"]]
+            right_lane = road[right_lane["right_neighbor"]]
             hops += 1
         mid = _midline(lane["left"], right_lane["right"])
         if mid is not None:
-            out.append(mid)
-    return out
+            candidates.append(mid)
+    return _dedupe_lines(candidates, _OPPOSING_TOL_M)
+
+
+def _dedupe_lines(lines: list[np.ndarray], tol_m: float) -> list[np.ndarray]:
+    """Keep each stretch once: points (1 m apart) within ``tol_m`` of a line kept before are cut out."""
+    kept: list[np.ndarray] = []
+    kept_geoms: list[Any] = []
+    for line in lines:
+        pts = _resample(line, max(2, int(math.ceil(_length(line))) + 1))
+        if kept_geoms:
+            covered = shapely.distance(shapely.points(pts), shapely.multilinestrings(kept_geoms)) < tol_m
+        else:
+            covered = np.zeros(pts.shape[0], dtype=bool)
+        run: list[np.ndarray] = []
+        for p, c in zip(pts, covered.tolist()):
+            if c:
+                if len(run) >= 2:
+                    kept.append(np.asarray(run))
+                    kept_geoms.append(shapely.LineString(run))
+                run = []
+            else:
+                run.append(p)
+        if len(run) >= 2:
+            kept.append(np.asarray(run))
+            kept_geoms.append(shapely.LineString(run))
+    return kept
 
 
 def _midline(left: np.ndarray, right: np.ndarray) -> np.ndarray | None:

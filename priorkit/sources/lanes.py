@@ -1,0 +1,146 @@
+"""Frames sampled along an HD map's lane centrelines (``[frames] source = "lanes"``).
+
+One real log gives about 160 frames at 10 Hz; its map gives thousands. Every lane centreline is sampled
+every ``spacing_m`` metres of arc length from its start (s = 0, spacing, 2·spacing, … < length, so a lane's
+end, which is its successor's start, is sampled once), in its direction of travel and, where the lane
+may be driven both ways (``HdMap.lane_two_way``), also in the other. The heading is the centreline's
+tangent; latitude and longitude come from the map's georeference (the log CRS). Poses that repeat one
+another (1 cm, 0.01 rad; several successors start at one point) are kept once.
+
+Frames carry ``frame_source = "lanes"``; ``frame_index`` numbers them in sampling order; ``timestamp_ns``
+is synthetic (``frame_index`` × 100 ms, no time was recorded). ``split`` is an area split
+(:func:`priorkit.splits.area_split`) with a buffer of the window's half diagonal: frames in the buffer
+are dropped; :func:`sample_lane_frames` also returns how many each split keeps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from priorkit.config import EgoWindow
+from priorkit.errors import ConfigError
+from priorkit.sources.hd_map import HdMap
+from priorkit.sources.logs import LogFrames
+from priorkit.splits import AreaSplit, area_split
+
+__all__ = ["lane_frames", "sample_lane_frames", "sample_lane_poses", "LANE_FRAME_PERIOD_NS"]
+
+#: Synthetic time step between lane frames (they have no recorded time).
+LANE_FRAME_PERIOD_NS = 100_000_000
+
+
+def sample_lane_poses(hd_map: HdMap, spacing_m: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Poses along every lane centreline: (x_m [F], y_m [F], yaw_rad [F], lane [F] int64 lane index).
+
+    Raises:
+        ConfigError: ``spacing_m`` is not positive.
+    """
+    if not (spacing_m > 0 and np.isfinite(spacing_m)):
+        raise ConfigError(f"[frames] lane_spacing_m must be a positive number of metres, got {spacing_m!r}")
+    coords = hd_map.lane_coords
+    offsets = hd_map.lane_offsets
+    n_lanes = offsets.shape[0] - 1
+    if n_lanes == 0 or coords.shape[0] < 2:
+        empty = np.zeros(0)
+        return empty, empty, empty, np.zeros(0, dtype=np.int64)
+    seg = np.linalg.norm(np.diff(coords, axis=0), axis=1)
+    ends = offsets[1:-1] - 1
+    seg[ends[(ends >= 0) & (ends < seg.shape[0])]] = 0.0  # no "segment" joins two lanes
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    start_c = cum[offsets[:-1]]
+    length = cum[offsets[1:] - 1] - start_c
+    counts = np.where(length > 0, np.ceil(length / spacing_m - 1e-9), 0).astype(np.int64)
+    lane = np.repeat(np.arange(n_lanes, dtype=np.int64), counts)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    k = np.arange(lane.shape[0]) - np.repeat(first, counts)
+    target = start_c[lane] + k * spacing_m
+    i = np.searchsorted(cum, target, side="right") - 1
+    lo = offsets[:-1][lane]
+    hi = offsets[1:][lane] - 2
+    i = np.clip(i, lo, hi)
+    # Skip zero-length segments so the tangent is defined.
+    d = coords[i + 1] - coords[i]
+    seg_len = np.hypot(d[:, 0], d[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(seg_len > 0, (target - cum[i]) / seg_len, 0.0)
+    p = coords[i] + np.clip(t, 0.0, 1.0)[:, None] * d
+    yaw = np.arctan2(d[:, 1], d[:, 0])
+    good = seg_len > 0
+    x, y, yaw, lane = p[good, 0], p[good, 1], yaw[good], lane[good]
+    two = hd_map.lane_two_way[lane]
+    if two.any():
+        x = np.concatenate([x, x[two]])
+        y = np.concatenate([y, y[two]])
+        yaw = np.concatenate([yaw, yaw[two] + np.pi])
+        lane = np.concatenate([lane, lane[two]])
+    yaw = (yaw + np.pi) % (2.0 * np.pi) - np.pi
+    key = np.column_stack([np.round(x * 100), np.round(y * 100), np.round(yaw * 100)]).astype(np.int64)
+    _, first_idx = np.unique(key, axis=0, return_index=True)
+    order = np.sort(first_idx)
+    return x[order], y[order], yaw[order], lane[order]
+
+
+def sample_lane_frames(
+    hd_map: HdMap,
+    spacing_m: float = 2.0,
+    *,
+    window: EgoWindow = EgoWindow(),
+    split_tile_m: float = 100.0,
+    split_val_fraction: float = 0.2,
+    split_seed: int = 0,
+    log_id: str | None = None,
+    drop_buffer: bool = True,
+) -> tuple[LogFrames, AreaSplit]:
+    """Lane frames and their area split (before dropping: ``split.report()`` says what each split keeps).
+
+    ``log_id`` defaults to ``"<map's log id or name>-lanes"``. With ``drop_buffer`` the frames in the
+    buffer between train and val areas are left out of the returned frames.
+    """
+    x, y, yaw, _lane = sample_lane_poses(hd_map, spacing_m)
+    split = area_split(
+        x, y, tile_m=split_tile_m, val_fraction=split_val_fraction, seed=split_seed, buffer_m=window.half_diagonal_m
+    )
+    keep = split.keep if drop_buffer else np.ones(x.shape[0], dtype=bool)
+    x, y, yaw = x[keep], y[keep], yaw[keep]
+    n = int(x.shape[0])
+    frame_index = np.arange(n, dtype=np.int64)
+    lon, lat = hd_map.crs.to_lonlat(x, y) if n else (np.zeros(0), np.zeros(0))
+    frames = LogFrames(
+        log_id=log_id or f"{hd_map.log_id or hd_map.name}-lanes",
+        source_path=hd_map.source_path,
+        crs=hd_map.crs,
+        frame_index=frame_index,
+        timestamp_ns=frame_index * LANE_FRAME_PERIOD_NS,
+        x_m=x.astype(np.float64),
+        y_m=y.astype(np.float64),
+        yaw_rad=yaw.astype(np.float64),
+        lon_deg=np.asarray(lon, dtype=np.float64),
+        lat_deg=np.asarray(lat, dtype=np.float64),
+        split=np.asarray(split.labels[keep], dtype=object),
+        frame_source="lanes",
+        map_path=hd_map.source_path,
+    )
+    return frames, split
+
+
+def lane_frames(
+    hd_map: HdMap,
+    spacing_m: float = 2.0,
+    *,
+    window: EgoWindow = EgoWindow(),
+    split_tile_m: float = 100.0,
+    split_val_fraction: float = 0.2,
+    split_seed: int = 0,
+    log_id: str | None = None,
+) -> LogFrames:
+    """Frames along the map's lanes, area-split, buffer frames dropped (see the module docstring)."""
+    frames, _ = sample_lane_frames(
+        hd_map,
+        spacing_m,
+        window=window,
+        split_tile_m=split_tile_m,
+        split_val_fraction=split_val_fraction,
+        split_seed=split_seed,
+        log_id=log_id,
+    )
+    return frames
