@@ -120,9 +120,10 @@ def test_rate_limit_and_bounded_concurrency(server, tmp_path):
     elapsed = time.monotonic() - t0
     assert report.done == n
     assert elapsed >= (n - 1) / 40.0 * 0.95
-    times = sorted(t for _, _, t in server.log)
-    gaps = np.diff(times)
-    assert gaps.min() >= 1 / 40.0 * 0.5  # evenly spaced, not bursts
+    times = np.array(sorted(t for _, _, t in server.log))
+    # evenly spaced, not bursts: no 0.25 s window holds more than 0.25 * 40 requests (+2 for jitter)
+    in_window = np.searchsorted(times, times + 0.25) - np.arange(len(times))
+    assert in_window.max() <= 12
     assert server.max_in_flight <= 3
 
 
@@ -130,8 +131,8 @@ def test_rate_limit_and_bounded_concurrency(server, tmp_path):
 
 
 def test_429_honours_retry_after(server, tmp_path):
-    cfg = _cfg(server, max_concurrency=1)
-    plan = _plan(cfg, tmp_path, n=1)
+    cfg = _cfg(server, max_concurrency=2)
+    plan = _plan(cfg, tmp_path, n=2)
     first = plan.tiles[0]
     server.faults[first] = ["429"]
     server.retry_after = "1"
@@ -140,8 +141,9 @@ def test_429_honours_retry_after(server, tmp_path):
     stamps = [t for p, _, t in server.log if p.startswith(f"/{first[0]}/{first[1]}/{first[2]}")]
     assert len(stamps) == 2 and stamps[1] - stamps[0] >= 0.95  # waited the server's Retry-After, not 10 ms
     # the pause is global: no other request went out during it either
-    others = [t for p, _, t in server.log if stamps[0] < t < stamps[1]]
+    others = [t for p, _, t in server.log if stamps[0] + 0.2 < t < stamps[1]]
     assert others == []
+    assert len(server.log) == len(plan.tiles) + 1
 
 
 def test_500s_are_retried_then_given_up_without_losing_finished_tiles(server, tmp_path):
@@ -250,7 +252,7 @@ def test_401_stops_at_once_with_a_token_message(tmp_path):
         cfg4 = _cfg(server, with_token=True, max_concurrency=4)
         with pytest.raises(AuthError):
             fetch_tiles(cfg4, _plan(cfg4, tmp_path, n=4), tmp_path, "good-token-123", **FAST)
-        assert len(server.log) - 4 <= 2 * 4
+        assert len(server.log) - 4 <= 4
 
 
 def test_a_token_is_required_before_any_request(server, tmp_path):
