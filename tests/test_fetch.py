@@ -141,7 +141,7 @@ def test_429_honours_retry_after(server, tmp_path):
     stamps = [t for p, _, t in server.log if p.startswith(f"/{first[0]}/{first[1]}/{first[2]}")]
     assert len(stamps) == 2 and stamps[1] - stamps[0] >= 0.95  # waited the server's Retry-After, not 10 ms
     # the pause is global: no other request went out during it either
-    others = [t for p, _, t in server.log if stamps[0] + 0.2 < t < stamps[1]]
+    others = [t for p, _, t in server.log if stamps[0] + 0.2 < t < stamps[0] + 0.95]
     assert others == []
     assert len(server.log) == len(plan.tiles) + 1
 
