@@ -66,7 +66,7 @@ Tile = tuple[int, int, int]
 # ------------------------------------------------------------------------------------------- planning
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class TilePlan:
     """What the satellite prior of one log needs, and what a fetch would do.
 
@@ -89,6 +89,12 @@ class TilePlan:
     frame_tile_offsets: tuple[int, ...]
     frame_tile_index: tuple[int, ...]
     frames_outside: int = 0
+
+    def __repr__(self) -> str:  # a plan may list 100k tiles: keep its repr to the counts
+        return (
+            f"TilePlan(source={self.spec.name!r}, frames={self.frames}, zooms={self.zooms}, "
+            f"tiles={len(self.tiles)}, cached={self.cached}, not_found={self.not_found}, missing={self.missing})"
+        )
 
     @property
     def frames(self) -> int:

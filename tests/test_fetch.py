@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.append(str(Path(__file__).resolve().parent))  # tests/servers.py
 from servers import TileServer, coord_tile_png  # noqa: E402
 
 from priorkit.config import EgoWindow, SatelliteConfig  # noqa: E402
@@ -289,7 +289,7 @@ def test_the_token_never_leaks(tmp_path, caplog):
     with TileServer(token=FAKE) as server:
         cfg = _cfg(server, with_token=True, max_retries=1)
         plan = _plan(cfg, tmp_path, n=3)
-        texts += [repr(plan), str(plan.to_json())]
+        texts += [repr(plan), str(plan.to_json()), "\n".join(plan.requests)]
         server.faults[plan.tiles[0]] = ["500"]
         server.faults[plan.tiles[1]] = ["truncate"]
         server.always[plan.tiles[2]] = "notimage"

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.append(str(Path(__file__).resolve().parents[1]))  # tests/servers.py
 from servers import TileServer, decode_coord_image  # noqa: E402
 
 from priorkit.config import EgoWindow, SatelliteConfig  # noqa: E402

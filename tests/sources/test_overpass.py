@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.append(str(Path(__file__).resolve().parents[1]))  # tests/servers.py
 from servers import OverpassServer  # noqa: E402
 
 from priorkit.errors import FetchError  # noqa: E402
