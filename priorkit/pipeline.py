@@ -23,7 +23,7 @@ from priorkit.errors import ConfigError, PriorkitError, ShardError
 from priorkit.executors import run_tasks
 from priorkit.priors.base import NOT_CONFIGURED, Absent, Pose
 from priorkit.priors.sd_raster import draw_sd_raster, encode_png
-from priorkit.priors.sd_vector import OUTSIDE_COVERAGE, frame_segments, sd_coverage, sd_vector_prior, window_boxes
+from priorkit.priors.sd_vector import OUTSIDE_COVERAGE, frame_segments, sd_coverage, sd_vector_prior, window_corners_world
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, load_manifest, shard_index_of, shard_stem
 from priorkit.shards.parquet import write_parquet_shard
@@ -143,7 +143,7 @@ class LogExtractor:
             network = project_roads(roads, frames.crs)
             sd_reason = None
             covered = sd_coverage(roads.bounds_lonlat, window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
-            offsets, chunks = network.query_boxes(window_boxes(window, frames.x_m, frames.y_m, frames.yaw_rad))
+            offsets, chunks = network.query_windows(window_corners_world(window, frames.x_m, frames.y_m, frames.yaw_rad))
             sources["sd"] = {**roads.describe(), "line_width_m": config.sd.line_width_m, "antialias": config.sd.antialias}
         else:
             sources["sd"] = {"kind": "absent", "reason": NOT_CONFIGURED}

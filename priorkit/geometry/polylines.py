@@ -100,19 +100,14 @@ def clip_segments_to_box(
     if p0.shape[0] == 0:
         return ClippedPieces.empty()
     d = p1 - p0
-    t0 = np.zeros(p0.shape[0])
-    t1 = np.ones(p0.shape[0])
-    keep = np.ones(p0.shape[0], dtype=bool)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for axis, half in ((0, half_x_m), (1, half_y_m)):
-            for p, q in ((-d[:, axis], p0[:, axis] + half), (d[:, axis], half - p0[:, axis])):
-                parallel = p == 0
-                keep &= ~(parallel & (q < 0))
-                r = q / p
-                entering = p < 0
-                leaving = p > 0
-                t0 = np.where(entering, np.maximum(t0, r), t0)
-                t1 = np.where(leaving, np.minimum(t1, r), t1)
+    # The four boundaries at once: p·t <= q for x >= -hx, x <= hx, y >= -hy, y <= hy.
+    pk = np.stack([-d[:, 0], d[:, 0], -d[:, 1], d[:, 1]], axis=1)
+    qk = np.stack([p0[:, 0] + half_x_m, half_x_m - p0[:, 0], p0[:, 1] + half_y_m, half_y_m - p0[:, 1]], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        r = qk / pk
+    keep = ~((pk == 0) & (qk < 0)).any(axis=1)
+    t0 = np.where(pk < 0, r, 0.0).max(axis=1, initial=0.0)
+    t1 = np.where(pk > 0, r, 1.0).min(axis=1, initial=1.0)
     keep &= t0 <= t1
     if not keep.any():
         return ClippedPieces.empty()

@@ -8,6 +8,9 @@ the window still shows its half-width inside.
 
 from __future__ import annotations
 
+import struct
+import zlib
+
 import cv2
 import numpy as np
 
@@ -18,13 +21,27 @@ from priorkit.schemas import SD_DRAW_ORDER, SD_PALETTE_RGB
 
 __all__ = ["draw_sd_raster", "encode_png", "line_thickness_px"]
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _SHIFT = 4  # sub-pixel bits for cv2's fixed-point coordinates
 _MAX_PX = 1 << 20  # keep fixed-point coordinates far from int32 overflow
 
 
 def line_thickness_px(window: EgoWindow, line_width_m: float) -> int:
-    """Line width in whole pixels (at least 1) for a width in metres."""
-    return max(1, int(round(line_width_m / window.resolution_m)))
+    """The drawn band's width in pixels for a width in metres: the odd integer ``2·floor(w/2) + 1``.
+
+    The band is symmetric about the centre line, so it spans an odd number of pixels across a road
+    aligned with the grid (1.5 m at 0.3 m/px: 5 px).
+    """
+    return 2 * int(line_width_m / window.resolution_m / 2.0 + 1e-9) + 1
+
+
+def _cv2_thickness(width_px: int) -> int:
+    """The ``thickness`` argument for which OpenCV draws a band ``width_px`` (odd) pixels wide.
+
+    OpenCV's thick lines come out wider than ``thickness``: an even thickness t draws t + 1 pixels
+    across, an odd one t + 2 (measured; pinned by a test), so an odd width w needs t = w - 1.
+    """
+    return 1 if width_px <= 1 else width_px - 1
 
 
 def draw_sd_raster(segments: EgoSegments, window: EgoWindow, line_width_m: float, antialias: bool = False) -> np.ndarray:
@@ -32,7 +49,7 @@ def draw_sd_raster(segments: EgoSegments, window: EgoWindow, line_width_m: float
     canvas = np.zeros((window.height_px, window.width_px, 3), dtype=np.uint8)
     if segments.p0.shape[0] == 0:
         return canvas
-    thickness = line_thickness_px(window, line_width_m)
+    thickness = _cv2_thickness(line_thickness_px(window, line_width_m))
     line_type = cv2.LINE_AA if antialias else cv2.LINE_8
     uv0 = window.ego_to_pixel(segments.p0)
     uv1 = window.ego_to_pixel(segments.p1)
@@ -45,9 +62,27 @@ def draw_sd_raster(segments: EgoSegments, window: EgoWindow, line_width_m: float
     return canvas
 
 
-def encode_png(rgb: np.ndarray) -> EncodedImage:
-    """Losslessly encode an [H, W, 3] uint8 RGB image as PNG."""
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:  # pragma: no cover - cv2 only fails on invalid arrays
-        raise ValueError("PNG encoding failed")
-    return EncodedImage(data=buf.tobytes(), encoding="png")
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+
+def encode_png(rgb: np.ndarray, level: int = 1) -> EncodedImage:
+    """Losslessly encode an [H, W, 3] uint8 RGB image as PNG (8-bit truecolour, filter 0, zlib ``level``).
+
+    A minimal writer: three times faster than OpenCV's encoder on the mostly-empty SD raster, and any
+    PNG reader decodes it (pinned by a test against OpenCV and Pillow).
+    """
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"encode_png needs an [H, W, 3] uint8 image, got {rgb.dtype} {rgb.shape}")
+    h, w, _ = rgb.shape
+    raw = np.zeros((h, 3 * w + 1), dtype=np.uint8)  # each scanline: filter byte 0, then RGB
+    raw[:, 1:] = rgb.reshape(h, 3 * w)
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    data = (
+        _PNG_SIGNATURE
+        + _png_chunk(b"IHDR", header)
+        + _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), level))
+        + _png_chunk(b"IEND", b"")
+    )
+    return EncodedImage(data=data, encoding="png")

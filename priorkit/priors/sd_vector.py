@@ -1,6 +1,6 @@
 """The SD vector prior: OpenStreetMap roads near the ego, in the ego frame, clipped and resampled.
 
-Pure given its source (a :class:`~priorkit.sources.osm.RoadNetwork`). Per log, :func:`window_boxes`
+Pure given its source (a :class:`~priorkit.sources.osm.RoadNetwork`). Per log, :func:`window_corners_world`
 and one bulk index query give every frame's candidate chunks; per frame, :func:`frame_segments` moves
 those segments rigidly into the ego frame, and :func:`sd_vector_prior` clips them to the window and
 resamples every piece to P points.
@@ -18,7 +18,7 @@ from priorkit.geometry.projection import LogCRS
 from priorkit.priors.base import Pose, VectorPrior
 from priorkit.sources.osm import RoadNetwork
 
-__all__ = ["EgoSegments", "window_boxes", "sd_coverage", "frame_segments", "sd_vector_prior", "OUTSIDE_COVERAGE"]
+__all__ = ["EgoSegments", "window_corners_world", "sd_coverage", "frame_segments", "sd_vector_prior", "OUTSIDE_COVERAGE"]
 
 OUTSIDE_COVERAGE = "outside OSM coverage"
 
@@ -45,12 +45,6 @@ def window_corners_world(window: EgoWindow, x_m: np.ndarray, y_m: np.ndarray, ya
     wx = np.asarray(x_m)[:, None] + c * corners[None, :, 0] - s * corners[None, :, 1]
     wy = np.asarray(y_m)[:, None] + s * corners[None, :, 0] + c * corners[None, :, 1]
     return np.stack([wx, wy], axis=-1)
-
-
-def window_boxes(window: EgoWindow, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
-    """Axis-aligned bounding box of every pose's window, [F, 4] (min_x, min_y, max_x, max_y) metres."""
-    corners = window_corners_world(window, x_m, y_m, yaw_rad)
-    return np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)
 
 
 def sd_coverage(

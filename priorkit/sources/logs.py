@@ -121,7 +121,7 @@ def select_frames(timestamps_ns: np.ndarray, rate_hz: float | None) -> tuple[np.
     right = np.clip(np.searchsorted(ts, frame_t), 1, ts.size - 1) if ts.size > 1 else np.zeros_like(k)
     left = np.maximum(right - 1, 0)
     pick = np.where(np.abs(ts[right] - frame_t) < np.abs(frame_t - ts[left]), right, left)
-    ok = np.abs(ts[pick] - frame_t) <= period_ns / 2.0
+    ok = np.abs(ts[pick] - frame_t) < period_ns / 2.0
     return k[ok], frame_t[ok], pick[ok].astype(np.int64)
 
 

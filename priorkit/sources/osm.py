@@ -250,21 +250,20 @@ class RoadNetwork:
     tree: shapely.STRtree
     bounds_lonlat: tuple[float, float, float, float]
 
-    def query_boxes(self, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Chunks whose bounding box meets each query box.
+    def query_windows(self, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Chunks whose bounding box meets each window (a quadrilateral), in one bulk query.
 
         Args:
-            boxes: [F, 4] (min_x, min_y, max_x, max_y) metres in the log CRS.
+            corners: [F, 4, 2] window corners, metres in the log CRS (any winding).
 
         Returns:
-            ``frame_offsets`` [F + 1] and ``chunks`` [K]: the chunks of box f are
+            ``frame_offsets`` [F + 1] and ``chunks`` [K]: the chunks of window f are
             ``chunks[frame_offsets[f]:frame_offsets[f+1]]``, ascending.
         """
-        geoms = shapely.box(boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3])
-        pairs = self.tree.query(geoms)
+        pairs = self.tree.query(shapely.polygons(np.asarray(corners, dtype=np.float64)), predicate="intersects")
         order = np.lexsort((pairs[1], pairs[0]))
         frame, chunk = pairs[0][order], pairs[1][order]
-        frame_offsets = np.searchsorted(frame, np.arange(boxes.shape[0] + 1)).astype(np.int64)
+        frame_offsets = np.searchsorted(frame, np.arange(corners.shape[0] + 1)).astype(np.int64)
         return frame_offsets, chunk.astype(np.int64)
 
     def segments_of_chunks(self, chunks: np.ndarray) -> np.ndarray:

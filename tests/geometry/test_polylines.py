@@ -1,0 +1,136 @@
+"""Clip and resample against shapely on random cases (hypothesis) and hand-worked ones."""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from priorkit.geometry.polylines import (
+    clip_polylines_to_box,
+    clip_segments_to_box,
+    piece_lengths,
+    resample_pieces,
+    segments_of,
+)
+
+HX, HY = 30.0, 15.0
+BOX = shapely.box(-HX, -HY, HX, HY)
+
+coord = st.one_of(
+    # millimetre grid: GEOS's noding of near-touching segments (1e-166 apart) is not what is under test
+    st.floats(-60, 60, allow_nan=False, allow_infinity=False).map(lambda v: round(v, 3)),
+    st.sampled_from([-HX, HX, -HY, HY, 0.0, -45.0, 45.0]),  # on edges and corners
+)
+point = st.tuples(coord, coord)
+polyline = st.lists(point, min_size=2, max_size=8)
+
+
+def _pieces(points: list[tuple[float, float]]):
+    pts = np.asarray(points, dtype=np.float64)
+    return pts, clip_polylines_to_box(pts, np.array([0, len(pts)]), HX, HY)
+
+
+@settings(max_examples=300, deadline=None)
+@given(polyline)
+def test_clip_length_matches_shapely_segmentwise(points):
+    pts, pieces = _pieces(points)
+    expected = sum(
+        shapely.intersection(shapely.linestrings(pts[i : i + 2]), BOX).length
+        for i in range(len(pts) - 1)
+        if not np.allclose(pts[i], pts[i + 1])
+    )
+    got = float(piece_lengths(pieces.coords, pieces.offsets).sum()) if pieces.count else 0.0
+    assert abs(got - expected) < 1e-6
+
+
+@settings(max_examples=300, deadline=None)
+@given(polyline)
+def test_clip_pieces_lie_inside_window_and_on_the_line(points):
+    pts, pieces = _pieces(points)
+    if pieces.count == 0:
+        return
+    assert np.all(np.abs(pieces.coords[:, 0]) <= HX + 1e-9)
+    assert np.all(np.abs(pieces.coords[:, 1]) <= HY + 1e-9)
+    line = shapely.linestrings(pts)
+    assert shapely.distance(shapely.points(pieces.coords), line).max() < 1e-7
+    assert np.all(np.diff(pieces.offsets) >= 2)
+    assert np.all(piece_lengths(pieces.coords, pieces.offsets) > 0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(polyline)
+def test_clip_piece_count_matches_shapely_for_simple_lines(points):
+    pts, pieces = _pieces(points)
+    line = shapely.linestrings(pts)
+    if not shapely.is_simple(line) or line.length == 0 or shapely.is_closed(line):
+        # shapely merges a ring's two ends into one line; a path clip keeps them apart
+        return
+    ref = shapely.line_merge(shapely.intersection(line, BOX))
+    lines = [g for g in shapely.get_parts(ref) if g.geom_type == "LineString" and g.length > 1e-6]
+    assert pieces.count == len(lines)
+
+
+def test_line_leaving_and_reentering_becomes_two_pieces():
+    pts = np.array([[-40.0, 0.0], [0.0, 0.0], [0.0, 40.0], [10.0, 40.0], [10.0, 0.0], [40.0, 0.0]])
+    pieces = clip_polylines_to_box(pts, np.array([0, 6]), HX, HY)
+    assert pieces.count == 2
+    first = pieces.coords[pieces.offsets[0] : pieces.offsets[1]]
+    np.testing.assert_allclose(first, [[-30, 0], [0, 0], [0, 15]])
+    second = pieces.coords[pieces.offsets[1] : pieces.offsets[2]]
+    np.testing.assert_allclose(second, [[10, 15], [10, 0], [30, 0]])
+
+
+def test_line_touching_a_corner_gives_nothing():
+    pts = np.array([[20.0, 25.0], [40.0, 5.0]])  # touches (30, 15) only
+    assert clip_polylines_to_box(pts, np.array([0, 2]), HX, HY).count == 0
+
+
+def test_degenerate_lines_give_nothing():
+    pts = np.array([[1.0, 1.0], [1.0, 1.0], [5.0, 5.0]])
+    # polyline 0: two identical points; polyline 1: a single point
+    pieces = clip_polylines_to_box(pts, np.array([0, 2, 3]), HX, HY)
+    assert pieces.count == 0
+
+
+def test_line_along_the_edge_is_kept():
+    pts = np.array([[-40.0, 15.0], [40.0, 15.0]])
+    pieces = clip_polylines_to_box(pts, np.array([0, 2]), HX, HY)
+    assert pieces.count == 1
+    np.testing.assert_allclose(pieces.coords, [[-30, 15], [30, 15]])
+
+
+def test_subset_of_segments_still_joins_consecutive_ones():
+    pts = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [50.0, 0.0]])
+    start, parent = segments_of(np.array([0, 5]))
+    # Drop segment 1: the remaining ones make two pieces, not one.
+    keep = np.array([0, 2, 3])
+    pieces = clip_segments_to_box(pts[start[keep]], pts[start[keep] + 1], start[keep], parent[keep], HX, HY)
+    assert pieces.count == 2
+    np.testing.assert_allclose(pieces.coords[pieces.offsets[1] : pieces.offsets[2]], [[2, 0], [3, 0], [30, 0]])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(point, min_size=2, max_size=8), st.integers(2, 20))
+def test_resample_is_uniform_by_arc_length(points, n):
+    pts = np.asarray(points, dtype=np.float64)
+    line = shapely.linestrings(pts)
+    out = resample_pieces(pts, np.array([0, len(pts)]), n)[0]
+    assert out.shape == (n, 2)
+    np.testing.assert_allclose(out[0], pts[0])
+    np.testing.assert_allclose(out[-1], pts[-1])
+    # Every resampled point is the shapely point at its arc-length fraction.
+    expected = shapely.get_coordinates(shapely.line_interpolate_point(line, np.linspace(0, 1, n), normalized=True))
+    if line.length > 1e-9:
+        np.testing.assert_allclose(out, expected, atol=1e-6)
+
+
+def test_resample_many_pieces_at_once_matches_one_by_one():
+    rng = np.random.default_rng(3)
+    parts = [rng.uniform(-20, 20, (k, 2)) for k in (2, 5, 3, 7)]
+    coords = np.concatenate(parts)
+    offsets = np.concatenate([[0], np.cumsum([len(p) for p in parts])])
+    together = resample_pieces(coords, offsets, 11)
+    for k, p in enumerate(parts):
+        np.testing.assert_allclose(together[k], resample_pieces(p, np.array([0, len(p)]), 11)[0])
