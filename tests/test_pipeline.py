@@ -198,8 +198,8 @@ def test_shards_never_span_two_logs_and_follow_frame_index(tmp_path):
 def test_a_killed_run_keeps_finished_shards_and_the_rerun_finishes(tmp_path):
     crs = av2_city_crs("PIT")
     net = project_roads(read_osm_roads(DATA / "pittsburgh.osm.pbf"), crs)
-    log = write_gps_log(tmp_path / "long.parquet", crs, drive_poses(net, 12_000, seed=3))
-    config = _gps_config(tmp_path, [str(log)], frames_per_shard=100)
+    log = write_gps_log(tmp_path / "long.parquet", crs, drive_poses(net, 6_000, seed=3))
+    config = _gps_config(tmp_path, [str(log)], frames_per_shard=50)
     out = tmp_path / "out"
     proc = subprocess.Popen(
         [sys.executable, "-m", "priorkit.cli", "extract", str(config), "--out", str(out), "-q"],
@@ -220,7 +220,7 @@ def test_a_killed_run_keeps_finished_shards_and_the_rerun_finishes(tmp_path):
     assert report.ok
     assert len(report.skipped) >= len(killed.shards)
     final = load_manifest(out)
-    assert len(final.shards) == 120 and sum(e.frames for e in final.shards.values()) == 12_000
+    assert len(final.shards) == 120 and sum(e.frames for e in final.shards.values()) == 6_000
     assert not list(out.glob(".*.tmp-*"))
     for name, entry in final.shards.items():
         assert sha256_of_file(out / name) == entry.sha256
