@@ -1,0 +1,17 @@
+"""PyTorch reading of priorkit shards (install the ``torch`` extra).
+
+    from priorkit.torch import PriorDataset, collate_priors, SourceDropout
+    ds = PriorDataset("out/demo", priors=("hd", "sd", "satellite", "sd_raster"), max_polylines=128)
+    loader = torch.utils.data.DataLoader(ds, batch_size=8, collate_fn=collate_priors, num_workers=2)
+    dropout = SourceDropout(p=0.3, seed=0)
+    for batch in loader:
+        batch = dropout(batch)
+
+torch is imported only here (``priorkit.torch``); the rest of priorkit installs and imports without it.
+"""
+
+from __future__ import annotations
+
+from priorkit.torch.dataset import ENCODERS, PriorDataset, PriorIterableDataset, SourceDropout, collate_priors
+
+__all__ = ["PriorDataset", "PriorIterableDataset", "collate_priors", "SourceDropout", "ENCODERS"]
