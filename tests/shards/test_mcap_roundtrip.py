@@ -165,3 +165,20 @@ def test_corrupt_or_truncated_mcap_names_the_file(tmp_path: Path, shardgen) -> N
         read_mcap_shard(flipped, row_group=0)
     with pytest.raises(ShardError, match="missing.mcap"):
         read_mcap_shard(tmp_path / "missing.mcap")
+
+
+def test_foxglove_layout_shows_the_shard_topics() -> None:
+    layout = json.loads((Path(__file__).resolve().parents[2] / "examples" / "foxglove_layout.json").read_text())
+    panels = layout["configById"]
+    three_d = next(v for k, v in panels.items() if k.startswith("3D!"))
+    assert three_d["followTf"] == "base_link"
+    assert {"/prior/sd", "/prior/hd", "/gt/map"} <= {t for t, c in three_d["topics"].items() if c["visible"]}
+    images = {v["imageMode"]["imageTopic"] for k, v in panels.items() if k.startswith("Image!")}
+    assert images == {"/prior/satellite", "/prior/sd_raster"}
+    used = {t for t in three_d["topics"]} | images | {panels["map!gps"]["followTopic"], panels["RawMessages!frame"]["topicPath"]}
+    assert used <= set(TOPICS)
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
