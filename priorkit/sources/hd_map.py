@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -90,6 +91,9 @@ class IndexedPolylines:
     chunk_start: np.ndarray
     chunk_stop: np.ndarray
     tree: shapely.STRtree
+    seg_class: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int8))
+    seg_ring_start: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
+    _last: list = dataclasses.field(default_factory=lambda: [None, None], repr=False, compare=False)
 
     @classmethod
     def build(cls, coords: np.ndarray, offsets: np.ndarray, classes: np.ndarray, closed: np.ndarray) -> "IndexedPolylines":
@@ -110,16 +114,20 @@ class IndexedPolylines:
         else:
             chunk_start = chunk_stop = np.zeros(0, dtype=np.int64)
             boxes = np.array([], dtype=object)
+        classes = np.asarray(classes, dtype=np.int8)
+        closed = np.asarray(closed, dtype=bool)
         return cls(
             coords=coords,
             offsets=offsets,
-            classes=np.asarray(classes, dtype=np.int8),
-            closed=np.asarray(closed, dtype=bool),
+            classes=classes,
+            closed=closed,
             seg_start=seg_start,
             seg_parent=seg_parent,
             chunk_start=chunk_start,
             chunk_stop=chunk_stop,
             tree=shapely.STRtree(boxes),
+            seg_class=classes[seg_parent] if seg_parent.size else np.zeros(0, np.int8),
+            seg_ring_start=(closed[seg_parent] & (seg_start == offsets[seg_parent])) if seg_parent.size else np.zeros(0, bool),
         )
 
     @property
@@ -153,19 +161,47 @@ class IndexedPolylines:
         ``classes``: keep only these classes. ``offset`` = (dx, dy, dtheta): move the ego-frame lines by
         this rigid motion (``p' = R(dtheta) p + (dx, dy)``) before clipping. A closed ring whose start
         lies inside the box comes out as one piece, not two. Pieces' ``parent`` index this set.
+
+        The last full crop is remembered, so the HD prior and the ground truth of one frame (same pose,
+        unperturbed) share one clip.
         """
-        c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-        corners = np.array([[half_x_m, half_y_m], [half_x_m, -half_y_m], [-half_x_m, -half_y_m], [-half_x_m, half_y_m]])
-        if offset is not None:
+        key = (float(x_m), float(y_m), float(yaw_rad), float(half_x_m), float(half_y_m), offset)
+        if self._last[0] == key:
+            pieces = self._last[1]
+        else:
+            pieces = self._crop(x_m, y_m, yaw_rad, half_x_m, half_y_m, offset)
+            self._last[0], self._last[1] = key, pieces
+        if classes is None or pieces.count == 0:
+            return pieces
+        table = np.zeros(256, dtype=bool)
+        table[np.asarray(classes, dtype=np.int64)] = True
+        mask = table[self.classes[pieces.parent].astype(np.int64)]
+        if mask.all():
+            return pieces
+        counts = np.diff(pieces.offsets)[mask]
+        if counts.shape[0] == 0:
+            return ClippedPieces.empty()
+        vertex_mask = np.repeat(mask, np.diff(pieces.offsets))
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        return ClippedPieces(pieces.coords[vertex_mask], offsets, pieces.parent[mask])
+
+    def _crop(
+        self, x_m: float, y_m: float, yaw_rad: float, half_x_m: float, half_y_m: float, offset: tuple[float, float, float] | None
+    ) -> ClippedPieces:
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        if offset is None:
+            ex = abs(c) * half_x_m + abs(s) * half_y_m
+            ey = abs(s) * half_x_m + abs(c) * half_y_m
+            seg = self.segments_in_box(x_m - ex, y_m - ey, x_m + ex, y_m + ey)
+        else:
+            corners = np.array([[half_x_m, half_y_m], [half_x_m, -half_y_m], [-half_x_m, -half_y_m], [-half_x_m, half_y_m]])
             dx, dy, dth = offset
-            co, so = np.cos(dth), np.sin(dth)
+            co, so = math.cos(dth), math.sin(dth)
             q = corners - np.array([dx, dy])
             corners = np.column_stack([co * q[:, 0] + so * q[:, 1], -so * q[:, 0] + co * q[:, 1]])
-        wx = x_m + c * corners[:, 0] - s * corners[:, 1]
-        wy = y_m + s * corners[:, 0] + c * corners[:, 1]
-        seg = self.segments_in_box(wx.min(), wy.min(), wx.max(), wy.max())
-        if classes is not None and seg.size:
-            seg = seg[np.isin(self.classes[self.seg_parent[seg]], classes)]
+            wx = x_m + c * corners[:, 0] - s * corners[:, 1]
+            wy = y_m + s * corners[:, 0] + c * corners[:, 1]
+            seg = self.segments_in_box(wx.min(), wy.min(), wx.max(), wy.max())
         if seg.size == 0:
             return ClippedPieces.empty()
         start = self.seg_start[seg]
@@ -173,21 +209,24 @@ class IndexedPolylines:
         a = self._to_ego(self.coords[start], x_m, y_m, c, s, offset)
         b = self._to_ego(self.coords[start + 1], x_m, y_m, c, s, offset)
         pieces = clip_segments_to_box(a, b, start, parent, half_x_m, half_y_m)
-        if pieces.count > 1 and self.closed[pieces.parent].any():
-            pieces = self._join_ring_ends(pieces, x_m, y_m, c, s, offset)
+        if pieces.count > 1:
+            ring_start = self.seg_ring_start[seg]
+            if ring_start.any():
+                first = a[ring_start]
+                if ((np.abs(first[:, 0]) < half_x_m) & (np.abs(first[:, 1]) < half_y_m)).any():
+                    pieces = self._join_ring_ends(pieces, x_m, y_m, c, s, offset)
         return pieces
 
     @staticmethod
     def _to_ego(p: np.ndarray, x: float, y: float, c: float, s: float, offset: tuple[float, float, float] | None) -> np.ndarray:
-        dx = p[:, 0] - x
-        dy = p[:, 1] - y
-        ex = c * dx + s * dy
-        ey = -s * dx + c * dy
-        if offset is not None:
-            ox, oy, oth = offset
-            co, so = np.cos(oth), np.sin(oth)
-            ex, ey = co * ex - so * ey + ox, so * ex + co * ey + oy
-        return np.column_stack([ex, ey])
+        """World points [n, 2] to the ego frame (``R(yaw)^T (p - t)``), then the optional offset."""
+        if offset is None:
+            return (p - (x, y)) @ np.array([[c, -s], [s, c]])
+        ox, oy, oth = offset
+        co, so = math.cos(oth), math.sin(oth)
+        # p' = R(oth) R(yaw)^T (p - t) + o
+        rot = np.array([[co, -so], [so, co]]) @ np.array([[c, s], [-s, c]])
+        return (p - (x, y)) @ rot.T + (ox, oy)
 
     def _join_ring_ends(self, pieces: ClippedPieces, x: float, y: float, c: float, s: float, offset: Any) -> ClippedPieces:
         """Join the last and first piece of a closed ring when they meet at the ring's start vertex."""
