@@ -87,14 +87,13 @@ def extract(
     config: Path = CONFIG,
     out_dir: Path = typer.Option(..., "--out", "-o", help="Output folder for shards and manifest.json."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo every shard (default: skip finished ones)."),
-    format: Optional[list[str]] = typer.Option(None, "--format", "-f", help="parquet and/or mcap (overrides [output] format)."),
+    format: Optional[list[str]] = typer.Option(None, "--format", "-f", help="parquet, mcap or parquet,mcap (overrides [output] format)."),
     workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (0 = one per core)."),
     offline: bool = typer.Option(True, "--offline/--online", help="Read fetched data from the cache only (always true: extract never uses the network; run `priorkit fetch` first)."),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:
     """Extract every configured log's priors into shards and a manifest (a rerun skips finished shards)."""
-    import dataclasses
     import time
 
     from priorkit.config import OutputConfig
@@ -106,8 +105,8 @@ def extract(
         _fail("extract never uses the network; run `priorkit fetch CONFIG` to fill the cache, then extract")
     cfg = _load(config)
     if format:
-        cfg = cfg.replace(output=dataclasses.replace(cfg.output, format=tuple(format)))
-        OutputConfig(format=cfg.output.format, frames_per_shard=cfg.output.frames_per_shard)
+        formats = tuple(f.strip() for item in format for f in item.split(",") if f.strip())
+        cfg = cfg.replace(output=OutputConfig(format=formats, frames_per_shard=cfg.output.frames_per_shard))
     n_workers = default_workers() if workers == 0 else workers
     start = time.perf_counter()
     with _progress(quiet, "extract") as bar:
@@ -228,6 +227,100 @@ def render(out_dir: Path = typer.Argument(..., help="An output folder of `priork
         _fail(f"cannot write {image}; use a .png path in a writable folder")
     if not quiet:
         out.print(f"wrote {image} ({picture.shape[1]} x {picture.shape[0]} px)", highlight=False)
+
+
+@app.command()
+@_handles_errors
+def fetch(
+    config: Path = CONFIG,
+    token: Optional[str] = typer.Option(
+        None, "--token", help="Tile provider access token (default: $MAPBOX_ACCESS_TOKEN). Never stored or logged."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print what was fetched as JSON lines."),
+    verbose: int = VERBOSE,
+    quiet: bool = QUIET,
+) -> None:
+    """Fill the cache: OSM from the Overpass API and satellite tiles. The only command that uses the network."""
+    from priorkit.pipeline import fetch as run_fetch
+
+    _logging(verbose, quiet)
+    cfg = _load(config)
+    token = token or os.environ.get("MAPBOX_ACCESS_TOKEN") or None
+    with _progress(quiet, "fetch") as bar:
+        tasks: dict[str, Any] = {}
+
+        def on_progress(what: str, done: int, total: int, per_s: float) -> None:
+            if what not in tasks:
+                tasks[what] = bar.add_task(what, total=total, rate="")
+            bar.update(tasks[what], completed=done, total=total, rate=f"{per_s:,.1f} {what}/s")
+
+        summary = run_fetch(cfg, token=token, progress=on_progress)
+    for entry in summary.logs:
+        if as_json:
+            out.print(json.dumps(entry), highlight=False, soft_wrap=True)
+        elif not quiet:
+            parts = [f"log {entry['log_id']}:"]
+            if "osm" in entry:
+                parts.append(f"OSM {entry['osm']['file']}")
+            if "tiles" in entry:
+                t = entry["tiles"]
+                parts.append(f"tiles: {t['done']} fetched, {t['cached_before']} already cached, "
+                             f"{t['not_found']} without coverage, {len(t['failed'])} failed")
+            out.print(" ".join(parts) if len(parts) > 1 else parts[0] + " nothing to fetch", highlight=False)
+    if summary.failures:
+        first = summary.failures[0]
+        _fail(f"{len(summary.failures)} failure(s); first: {first['what']}: {first['error']}")
+
+
+@app.command()
+@_handles_errors
+def validate(
+    out_dir: Path = typer.Argument(..., help="An output folder of `priorkit extract`."),
+    quick: bool = typer.Option(False, "--quick", help="Check presence, size and sha256 only (no decoding)."),
+    verbose: int = VERBOSE,
+    quiet: bool = QUIET,
+) -> None:
+    """Check every shard against the manifest (sha256, frame counts) and the schema; non-zero on any problem."""
+    from priorkit.shards.validate import validate_dir
+
+    _logging(verbose, quiet)
+    report = validate_dir(out_dir, deep=not quick)
+    for problem in report.problems:
+        err.print(str(problem), highlight=False, soft_wrap=True)
+    if not report.ok:
+        _fail(report.summary())
+    if not quiet:
+        out.print(report.summary(), highlight=False)
+
+
+@app.command()
+@_handles_errors
+def align(
+    config: Path = CONFIG,
+    as_json: bool = typer.Option(False, "--json", help="One JSON object per log."),
+    verbose: int = VERBOSE,
+    quiet: bool = QUIET,
+) -> None:
+    """Estimate the rigid offset between the OSM roads and the HD map of every log, with uncertainty and residual."""
+    from priorkit.pipeline import align as run_align
+
+    _logging(verbose, quiet)
+    results = run_align(_load(config))
+    for r in results:
+        if as_json:
+            out.print(json.dumps(r), highlight=False, soft_wrap=True)
+        elif "error" in r:
+            err.print(f"log {r.get('log_id', '?')}: {r['error']}", highlight=False)
+        else:
+            out.print(
+                f"log {r['log_id']}: OSM = HD moved by dx {r['dx_m']:+.2f} ± {r['sigma_dx_m']:.2f} m, "
+                f"dy {r['dy_m']:+.2f} ± {r['sigma_dy_m']:.2f} m, dtheta {r['dtheta_deg']:+.3f} ± "
+                f"{r['sigma_dtheta_deg']:.3f} deg; residual RMS {r['residual_before_rms_m']:.2f} m -> "
+                f"{r['residual_rms_m']:.2f} m over {r['matched']} of {r['samples']} samples",
+                highlight=False,
+            )
+    if any("error" in r for r in results):
+        _fail("the offset could not be estimated for some logs (see above)")
 
 
 def main() -> None:

@@ -388,8 +388,20 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
         if name == "frames":
             table = dict(table)
             table["logs"] = _expand_logs(table.get("logs", []), base, where)
+        if name == "satellite" and isinstance(table.get("tiles"), str):
+            table = dict(table)
+            table["tiles"] = _resolve_local_tiles(table["tiles"], base)
         sections[name] = _build(cls, table, name, where, base)
     return RunConfig(path=path, **sections)
+
+
+def _resolve_local_tiles(tiles: str, base: Path) -> str:
+    """Make an ``mbtiles:PATH`` / ``dir:PATH`` tile source's path absolute (relative to the config)."""
+    for prefix in ("mbtiles:", "dir:"):
+        if tiles.startswith(prefix):
+            raw = Path(tiles[len(prefix):])
+            return prefix + str(raw if raw.is_absolute() else base / raw)
+    return tiles
 
 
 def _reject_secrets(table: dict[str, Any], section: str, where: str) -> None:

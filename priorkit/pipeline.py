@@ -8,9 +8,8 @@ is written under a temporary name and renamed, and the manifest is saved after e
 
 from __future__ import annotations
 
-import dataclasses
 import logging
-import shutil
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -28,8 +27,14 @@ from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, load_manifest, shard_index_of, shard_stem
 from priorkit.shards.parquet import write_parquet_shard
 from priorkit.shards.schema import SCHEMA_VERSION, FrameRecord, arrow_schema, records_to_table, shard_metadata
+from priorkit.priors.ground_truth import GroundTruthBuilder
+from priorkit.priors.hd_vector import HdPrior
+from priorkit.priors.satellite import SatellitePrior
 from priorkit.sources.av2 import AV2_ATTRIBUTION, read_av2_log
+from priorkit.sources.hd_map import load_hd_map
+from priorkit.sources.lanes import lane_frames
 from priorkit.sources.logs import LogFrames, read_gps_log
+from priorkit.sources.nuscenes import read_nuscenes_scenes
 from priorkit.sources.osm import OsmRoads, RoadNetwork, project_roads, read_osm_roads
 
 __all__ = [
@@ -41,7 +46,12 @@ __all__ = [
     "ExtractReport",
     "extract",
     "plan",
+    "fetch",
+    "align",
 ]
+
+#: The reason recorded for the SD priors when the config names an Overpass endpoint that was not fetched.
+OSM_NOT_FETCHED = "OSM not fetched (run priorkit fetch)"
 
 log = logging.getLogger(__name__)
 
@@ -60,24 +70,49 @@ def log_paths(config: RunConfig) -> list[Path]:
     return list(config.frames.logs)
 
 
-def read_log_frames(config: RunConfig, path: Path) -> LogFrames:
-    """Read one log's frames with the configured source and rate."""
+def read_log_frames(config: RunConfig, path: Path) -> list[LogFrames]:
+    """Read the frames of one configured entry with the configured source and rate.
+
+    Most sources give one log per entry; a nuScenes dataroot gives one per scene. ``lanes`` samples ego
+    poses along the HD map of an Argoverse 2 log (frame_source "lanes", split by area).
+    """
     frames = config.frames
     rate = frames.effective_rate_hz
     if frames.source == "av2":
-        return read_av2_log(path, rate_hz=rate, city=frames.city)
+        return [read_av2_log(path, rate_hz=rate, city=frames.city)]
     if frames.source == "gps":
-        return read_gps_log(path, rate_hz=rate)
-    raise ConfigError(f"[frames] source = {frames.source!r} is not available in this build")
+        return [read_gps_log(path, rate_hz=rate)]
+    if frames.source == "nuscenes":
+        corrections = config.hd.corrections if config.hd is not None else {}
+        return read_nuscenes_scenes(path, version=frames.nuscenes_version, rate_hz=rate, corrections=corrections)
+    if frames.source == "lanes":
+        log = read_av2_log(path, rate_hz=rate, city=frames.city)
+        hd_map = load_hd_map(log, config.hd)
+        if hd_map is None:
+            raise ConfigError(f"[frames] source = \"lanes\" needs an HD map; log {path} has none")
+        return [
+            lane_frames(
+                hd_map,
+                frames.lane_spacing_m,
+                window=config.window,
+                split_tile_m=frames.split_tile_m,
+                split_val_fraction=frames.split_val_fraction,
+                split_seed=frames.split_seed,
+                log_id=f"{log.log_id}-lanes",
+            )
+        ]
+    raise ConfigError(f"[frames] source = {frames.source!r} is not available")
 
 
 def iter_log_frames(config: RunConfig) -> Iterator[LogFrames | PriorkitError]:
-    """Every configured log's frames; a log that cannot be read yields its error instead (never raises)."""
+    """Every configured log's frames; an entry that cannot be read yields its error instead (never raises)."""
     for path in log_paths(config):
         try:
-            yield read_log_frames(config, path)
+            logs = read_log_frames(config, path)
         except PriorkitError as exc:
             yield exc
+            continue
+        yield from logs
 
 
 def log_bbox_lonlat(frames: LogFrames, window: EgoWindow) -> tuple[float, float, float, float]:
@@ -86,20 +121,33 @@ def log_bbox_lonlat(frames: LogFrames, window: EgoWindow) -> tuple[float, float,
     xs = np.concatenate([frames.x_m - r, frames.x_m + r, frames.x_m - r, frames.x_m + r])
     ys = np.concatenate([frames.y_m - r, frames.y_m - r, frames.y_m + r, frames.y_m + r])
     lon, lat = frames.crs.to_lonlat(xs, ys)
-    return (float(lon.min()), float(lat.min()), float(lon.max()), float(lat.max()))
+    # Rounded outwards to 1e-5 degrees (about a metre): plan, fetch and extract agree on the cache key.
+    q = 1e5
+    return (
+        math.floor(float(lon.min()) * q) / q,
+        math.floor(float(lat.min()) * q) / q,
+        math.ceil(float(lon.max()) * q) / q,
+        math.ceil(float(lat.max()) * q) / q,
+    )
 
 
 # ------------------------------------------------------------------------------------------------ per log
 
 
-def _osm_roads(config: RunConfig) -> OsmRoads | None:
-    """The run's OSM extract (parsed once per process), or None where SD is not configured."""
+def _osm_for_log(config: RunConfig, frames: LogFrames) -> tuple[OsmRoads | None, str | None]:
+    """A log's OSM roads (parsed once per file and process), or None with the reason SD is absent."""
     sd = config.sd
     if sd is None:
-        return None
+        return None, NOT_CONFIGURED
     if sd.osm is not None:
-        return read_osm_roads(sd.osm)
-    raise ConfigError("[sd] overpass is not available in this build; use [sd] osm = \"extract.osm.pbf\"")
+        return read_osm_roads(sd.osm), None
+    from priorkit.fetch import overpass_osm_path
+
+    path = overpass_osm_path(sd.overpass, log_bbox_lonlat(frames, config.window), config.cache.dir, sd.overpass_tile_deg)
+    if not path.exists():
+        log.warning("log %s: %s has not been fetched from %s; run `priorkit fetch`", frames.log_id, path.name, sd.overpass)
+        return None, OSM_NOT_FETCHED
+    return read_osm_roads(path), None
 
 
 @dataclass
@@ -108,7 +156,8 @@ class LogExtractor:
 
     ``network``: the OSM roads in the log's CRS (None where SD is absent for the whole log, with
     ``sd_reason``); ``sd_covered`` [F]: whether each frame's window lies inside the extract's coverage;
-    ``chunk_offsets`` / ``chunks``: each frame's candidate index chunks.
+    ``chunk_offsets`` / ``chunks``: each frame's candidate index chunks; ``hd`` / ``gt``: the HD prior and
+    ground truth (None: not configured); ``satellite``: the satellite prior (None: not configured).
     """
 
     config: RunConfig
@@ -118,11 +167,18 @@ class LogExtractor:
     sd_covered: np.ndarray
     chunk_offsets: np.ndarray
     chunks: np.ndarray
+    hd: HdPrior | None = None
+    gt: GroundTruthBuilder | None = None
+    satellite: SatellitePrior | None = None
     sources: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
-    def for_log(cls, config: RunConfig, frames: LogFrames, roads: OsmRoads | None) -> "LogExtractor":
-        """Project and index the sources for one log."""
+    def for_log(cls, config: RunConfig, frames: LogFrames) -> "LogExtractor":
+        """Parse, project and index every configured source for one log.
+
+        Raises:
+            PriorkitError: a source file is missing or malformed (the message names it).
+        """
         window = config.window
         n = len(frames)
         sources: dict[str, Any] = {
@@ -131,32 +187,48 @@ class LogExtractor:
                 "log": frames.source_path.name,
                 "frame_source": frames.frame_source,
                 "rate_hz": config.frames.effective_rate_hz,
-                "attribution": [AV2_ATTRIBUTION] if config.frames.source == "av2" else [],
+                "attribution": [AV2_ATTRIBUTION] if config.frames.source in ("av2", "lanes") else [],
             }
         }
+        roads, sd_reason = _osm_for_log(config, frames)
         network = None
-        sd_reason: str | None = NOT_CONFIGURED
         covered = np.zeros(n, dtype=bool)
         offsets = np.zeros(n + 1, dtype=np.int64)
         chunks = np.zeros(0, dtype=np.int64)
         if roads is not None:
             network = project_roads(roads, frames.crs)
-            sd_reason = None
             covered = sd_coverage(roads.bounds_lonlat, window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
             offsets, chunks = network.query_windows(window_corners_world(window, frames.x_m, frames.y_m, frames.yaw_rad))
             sources["sd"] = {**roads.describe(), "line_width_m": config.sd.line_width_m, "antialias": config.sd.antialias}
+            if config.sd.overpass is not None:
+                sources["sd"]["endpoint"] = config.sd.overpass
         else:
-            sources["sd"] = {"kind": "absent", "reason": NOT_CONFIGURED}
-        for name in ("hd", "satellite"):
-            sources[name] = {"kind": "absent", "reason": NOT_CONFIGURED}
-        return cls(config, frames, network, sd_reason, covered, offsets, chunks, sources)
+            sources["sd"] = {"kind": "absent", "reason": sd_reason}
+        hd = gt = None
+        if config.hd is not None:
+            hd_map = load_hd_map(frames, config.hd)
+            hd = HdPrior.for_log(hd_map, window, config.hd.perturb)
+            gt = GroundTruthBuilder.for_log(hd_map, window)
+            sources["hd"] = hd.describe()
+            sources["gt"] = gt.describe()
+        else:
+            sources["hd"] = sources["gt"] = {"kind": "absent", "reason": NOT_CONFIGURED}
+        satellite = None
+        if config.satellite is not None:
+            satellite = SatellitePrior.for_log(config.satellite, window, frames.crs, config.cache.dir)
+        else:
+            sources["satellite"] = {"kind": "absent", "reason": NOT_CONFIGURED}
+        return cls(config, frames, network, sd_reason, covered, offsets, chunks, hd, gt, satellite, sources)
 
     def metadata(self) -> dict[str, Any]:
-        """The shard metadata for this log's shards."""
+        """The shard metadata for this log's shards (the satellite's zooms as used so far)."""
+        sources = dict(self.sources)
+        if self.satellite is not None:
+            sources["satellite"] = self.satellite.describe()
         return shard_metadata(
             window_json=self.config.window.to_json(),
             crs_json=self.frames.crs.to_json(),
-            sources=self.sources,
+            sources=sources,
             config_hash=self.config.config_hash(),
             log_id=self.frames.log_id,
             priorkit_version=priorkit.__version__,
@@ -164,10 +236,13 @@ class LogExtractor:
 
     def record(self, i: int) -> FrameRecord:
         """Extract every prior of the frame at position ``i``."""
-        frames, window = self.frames, self.config.window
+        frames = self.frames
         pose = frames.pose(i)
         sd, sd_raster = self._sd(i, pose)
         not_configured = Absent(NOT_CONFIGURED)
+        hd, hd_offset = self.hd.extract(pose) if self.hd is not None else (not_configured, None)
+        gt = self.gt.extract(pose) if self.gt is not None else not_configured
+        satellite = self.satellite.extract(pose) if self.satellite is not None else not_configured
         return FrameRecord(
             log_id=frames.log_id,
             frame_index=pose.frame_index,
@@ -179,12 +254,12 @@ class LogExtractor:
             yaw=pose.yaw_rad,
             ego_x=pose.x_m,
             ego_y=pose.y_m,
-            hd=not_configured,
+            hd=hd,
             sd=sd,
-            satellite=not_configured,
+            satellite=satellite,
             sd_raster=sd_raster,
-            gt=not_configured,
-            hd_offset=None,
+            gt=gt,
+            hd_offset=hd_offset,
         )
 
     def _sd(self, i: int, pose: Pose) -> tuple[Any, Any]:
@@ -254,7 +329,8 @@ def _write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, posit
                     f"log {frames.log_id} frame {int(frames.frame_index[i])}: extraction failed "
                     f"({type(exc).__name__}: {exc})"
                 ) from exc
-        schema = arrow_schema(config.window.points_per_polyline, extractor.metadata())
+        metadata = extractor.metadata()
+        schema = arrow_schema(config.window.points_per_polyline, metadata)
         table = records_to_table(records, schema)
         stem = shard_stem(frames.log_id, shard_index)
         entries = []
@@ -263,7 +339,9 @@ def _write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, posit
             if fmt == "parquet":
                 write_parquet_shard(table, path)
             else:
-                raise ConfigError(f"[output] format {fmt!r} is not available in this build")
+                from priorkit.shards.mcap import write_mcap_shard
+
+                write_mcap_shard(table, metadata, path)
             entries.append(
                 ShardEntry(
                     name=path.name,
@@ -340,9 +418,10 @@ def extract(
     """
     global _WORKER, _WORKER_OUT
     out_dir = Path(out_dir)
+    if config.sd is not None and config.sd.osm is not None:
+        read_osm_roads(config.sd.osm)  # a missing or broken extract fails the run once, up front
     manifest = _prepare_out_dir(out_dir, config, overwrite)
     report = ExtractReport(out_dir=out_dir)
-    roads = _osm_roads(config)
     total = 0
     for item in iter_log_frames(config):
         if isinstance(item, PriorkitError):
@@ -355,7 +434,12 @@ def extract(
             failure = {"what": f"log {frames.log_id}", "error": f"{frames.source_path}: no frames at the configured rate"}
             report.failures.append(failure)
             continue
-        extractor = LogExtractor.for_log(config, frames, roads)
+        try:
+            extractor = LogExtractor.for_log(config, frames)
+        except PriorkitError as exc:
+            log.error("log %s: %s", frames.log_id, exc)
+            report.failures.append({"what": f"log {frames.log_id}", "error": str(exc)})
+            continue
         manifest.logs[frames.log_id] = {
             "source": str(frames.source_path.name),
             "frames": len(frames),
@@ -395,8 +479,14 @@ def extract(
 
 
 def plan(config: RunConfig) -> list[dict[str, Any]]:
-    """What an extract would do, per log: frames, CRS, bbox, SD coverage (JSON-able dicts)."""
-    roads = _osm_roads(config)
+    """What fetch and extract would do, per log (JSON-able dicts; reads only local files and the cache).
+
+    Per log: frames, CRS, bbox; SD: the extract, or the Overpass request and whether it is cached, and
+    how many frames lie inside the coverage; HD: the map and how many frames it covers; satellite: zooms,
+    tiles needed, cached, missing and the requests a fetch would send (token redacted).
+    """
+    from priorkit.fetch import overpass_osm_path, plan_tiles
+
     out: list[dict[str, Any]] = []
     for item in iter_log_frames(config):
         if isinstance(item, PriorkitError):
@@ -406,16 +496,165 @@ def plan(config: RunConfig) -> list[dict[str, Any]]:
         entry: dict[str, Any] = {
             "log_id": frames.log_id,
             "source": config.frames.source,
+            "frame_source": frames.frame_source,
             "frames": len(frames),
             "rate_hz": config.frames.effective_rate_hz,
             "crs": frames.crs.to_json(),
             "bbox_lonlat": list(log_bbox_lonlat(frames, config.window)) if len(frames) else None,
             "shards": len(np.unique(frames.frame_index // config.output.frames_per_shard)),
         }
-        if roads is not None and len(frames):
-            covered = sd_coverage(roads.bounds_lonlat, config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
-            entry["sd"] = {"osm": roads.path.name, "ways": roads.count, "frames_in_coverage": int(covered.sum())}
-        else:
-            entry["sd"] = {"reason": NOT_CONFIGURED if roads is None else "no frames"}
+        splits = [s for s in frames.split.tolist() if s is not None]
+        if splits:
+            entry["splits"] = {k: splits.count(k) for k in sorted(set(splits))}
+        if not len(frames):
+            out.append(entry)
+            continue
+        try:
+            if config.sd is None:
+                entry["sd"] = {"reason": NOT_CONFIGURED}
+            else:
+                sd: dict[str, Any] = {}
+                if config.sd.overpass is not None:
+                    bbox = log_bbox_lonlat(frames, config.window)
+                    path = overpass_osm_path(config.sd.overpass, bbox, config.cache.dir, config.sd.overpass_tile_deg)
+                    sd.update({"overpass": config.sd.overpass, "cached": path.exists(), "cache_file": path.name})
+                roads, reason = _osm_for_log(config, frames)
+                if roads is not None:
+                    covered = sd_coverage(roads.bounds_lonlat, config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
+                    sd.update({"osm": roads.path.name, "ways": roads.count, "frames_in_coverage": int(covered.sum())})
+                else:
+                    sd["reason"] = reason
+                entry["sd"] = sd
+            if config.hd is None:
+                entry["hd"] = {"reason": NOT_CONFIGURED}
+            else:
+                hd_map = load_hd_map(frames, config.hd)
+                entry["hd"] = (
+                    {"reason": "no HD map for this log"}
+                    if hd_map is None
+                    else {**hd_map.describe(), "frames_in_map": int(np.sum(hd_map.contains(frames.x_m, frames.y_m)))}
+                )
+            if config.satellite is None:
+                entry["satellite"] = {"reason": NOT_CONFIGURED}
+            else:
+                tiles = plan_tiles(
+                    config.satellite, config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad, config.cache.dir
+                )
+                entry["satellite"] = tiles.to_json()
+        except PriorkitError as exc:
+            entry["error"] = str(exc)
         out.append(entry)
     return out
+
+
+# ------------------------------------------------------------------------------------------------ fetch
+
+
+@dataclass
+class FetchSummary:
+    """What one fetch run did, per log: the Overpass file and the tiles report."""
+
+    logs: list[dict[str, Any]] = field(default_factory=list)
+    failures: list[dict[str, str]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """True when everything needed is now in the cache (or known to have no coverage)."""
+        return not self.failures
+
+
+def fetch(
+    config: RunConfig,
+    token: str | None = None,
+    progress: Callable[[str, int, int, float], None] | None = None,
+) -> FetchSummary:
+    """Fill the cache for every log: OSM from Overpass (where configured) and the satellite tiles.
+
+    The only stage that talks to a network. ``token``: the tile provider's access token (from
+    ``MAPBOX_ACCESS_TOKEN`` or ``--token``; never stored). ``progress(what, done, total, per_s)``.
+
+    Raises:
+        AuthError: the tile server refused the token (nothing is retried; what was fetched stays cached).
+    """
+    from priorkit.errors import AuthError
+    from priorkit.fetch import fetch_overpass, fetch_tiles, plan_tiles
+
+    summary = FetchSummary()
+    for item in iter_log_frames(config):
+        if isinstance(item, PriorkitError):
+            summary.failures.append({"what": "log", "error": str(item)})
+            continue
+        frames = item
+        entry: dict[str, Any] = {"log_id": frames.log_id}
+        if not len(frames):
+            summary.logs.append(entry)
+            continue
+        try:
+            if config.sd is not None and config.sd.overpass is not None:
+                bbox = log_bbox_lonlat(frames, config.window)
+                path = fetch_overpass(
+                    config.sd.overpass,
+                    bbox,
+                    config.cache.dir,
+                    config.sd.overpass_tile_deg,
+                    progress=(lambda d, t, r: progress("osm", d, t, r)) if progress else None,
+                )
+                entry["osm"] = {"endpoint": config.sd.overpass, "bbox_lonlat": list(bbox), "file": path.name}
+            if config.satellite is not None:
+                tile_plan = plan_tiles(
+                    config.satellite, config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad, config.cache.dir
+                )
+                report = fetch_tiles(
+                    config.satellite,
+                    tile_plan,
+                    config.cache.dir,
+                    token,
+                    progress=(lambda d, t, r: progress("tiles", d, t, r)) if progress else None,
+                )
+                entry["tiles"] = report.to_json()
+                if not report.ok:
+                    summary.failures.append(
+                        {"what": f"tiles of log {frames.log_id}", "error": f"{len(report.failed)} tile(s) failed, "
+                         f"{report.cancelled} not attempted; rerun `priorkit fetch` to retry them"}
+                    )
+        except AuthError:
+            raise
+        except PriorkitError as exc:
+            summary.failures.append({"what": f"log {frames.log_id}", "error": str(exc)})
+        summary.logs.append(entry)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------ align
+
+
+def align(config: RunConfig) -> list[dict[str, Any]]:
+    """The rigid OSM ↔ HD-map offset of every log's map area (JSON-able dicts, one per log).
+
+    OSM road centrelines are matched against the HD map's road centrelines (not lane centrelines), over
+    the whole map of the log; see :func:`priorkit.align.estimate_offset`.
+    """
+    from priorkit.align import estimate_offset
+
+    if config.sd is None:
+        raise ConfigError(f"{config.path or 'config'}: align needs an [sd] section (the OSM roads)")
+    results: list[dict[str, Any]] = []
+    for item in iter_log_frames(config):
+        if isinstance(item, PriorkitError):
+            results.append({"error": str(item)})
+            continue
+        frames = item
+        try:
+            hd_map = load_hd_map(frames, config.hd)
+            if hd_map is None:
+                results.append({"log_id": frames.log_id, "error": "no HD map for this log"})
+                continue
+            roads, reason = _osm_for_log(config, frames)
+            if roads is None:
+                results.append({"log_id": frames.log_id, "error": f"no OSM roads: {reason}"})
+                continue
+            result = estimate_offset(project_roads(roads, frames.crs), hd_map)
+            results.append({"log_id": frames.log_id, **result.to_json()})
+        except PriorkitError as exc:
+            results.append({"log_id": frames.log_id, "error": str(exc)})
+    return results
