@@ -15,6 +15,7 @@ the model's SE(2) alignment.
 
 from __future__ import annotations
 
+import math
 import zlib
 from dataclasses import dataclass
 from typing import Any
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from priorkit.config import EgoWindow, HdPerturbation
+from priorkit.errors import ConfigError
 from priorkit.geometry.polylines import resample_pieces
 from priorkit.priors.base import Absent, Pose, VectorPrior
 from priorkit.schemas import ElementClass
@@ -50,7 +52,18 @@ class HdPrior:
 
     @classmethod
     def for_log(cls, hd_map: HdMap | None, window: EgoWindow, perturb: HdPerturbation | None = None) -> "HdPrior":
-        """The prior of a log whose map is ``hd_map`` (None: the log has no HD map; every frame is absent)."""
+        """The prior of a log whose map is ``hd_map`` (None: the log has no HD map; every frame is absent).
+
+        Raises:
+            ConfigError: a perturbation sigma is negative or not finite, or dropout is outside [0, 1].
+        """
+        if perturb is not None:
+            for name in ("sigma_x_m", "sigma_y_m", "sigma_theta_rad"):
+                value = getattr(perturb, name)
+                if not (math.isfinite(value) and value >= 0):
+                    raise ConfigError(f"[hd.perturb] {name} must be a finite number >= 0, got {value!r}")
+            if not 0.0 <= perturb.dropout <= 1.0:
+                raise ConfigError(f"[hd.perturb] dropout must be within [0, 1], got {perturb.dropout!r}")
         return cls(hd_map=hd_map, window=window, perturb=perturb)
 
     def extract(self, pose: Pose) -> tuple[VectorPrior | Absent, tuple[float, float, float] | None]:

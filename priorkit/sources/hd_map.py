@@ -72,7 +72,7 @@ def rings_of(geom: Any) -> list[np.ndarray]:
     return rings
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class IndexedPolylines:
     """A classed polyline set with a segment table and an STRtree over chunks of consecutive segments.
 
@@ -93,7 +93,7 @@ class IndexedPolylines:
     tree: shapely.STRtree
     seg_class: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int8))
     seg_ring_start: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
-    _last: list = dataclasses.field(default_factory=lambda: [None, None], repr=False, compare=False)
+    _last: list = dataclasses.field(default_factory=lambda: [None], repr=False, compare=False)
 
     @classmethod
     def build(cls, coords: np.ndarray, offsets: np.ndarray, classes: np.ndarray, closed: np.ndarray) -> "IndexedPolylines":
@@ -166,11 +166,12 @@ class IndexedPolylines:
         unperturbed) share one clip.
         """
         key = (float(x_m), float(y_m), float(yaw_rad), float(half_x_m), float(half_y_m), offset)
-        if self._last[0] == key:
-            pieces = self._last[1]
+        last = self._last[0]  # one (key, pieces) tuple, swapped atomically: safe with threads too
+        if last is not None and last[0] == key:
+            pieces = last[1]
         else:
             pieces = self._crop(x_m, y_m, yaw_rad, half_x_m, half_y_m, offset)
-            self._last[0], self._last[1] = key, pieces
+            self._last[0] = (key, pieces)
         if classes is None or pieces.count == 0:
             return pieces
         table = np.zeros(256, dtype=bool)
@@ -268,7 +269,7 @@ class IndexedPolylines:
         return ClippedPieces(coords, offsets, np.asarray(out_parent, dtype=np.int64))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class HdMap:
     """One dataset map in a log's metric CRS (Argoverse 2 log map archive or nuScenes map expansion).
 

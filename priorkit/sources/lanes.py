@@ -90,16 +90,24 @@ def sample_lane_frames(
     split_seed: int = 0,
     log_id: str | None = None,
     drop_buffer: bool = True,
+    official_split: str | None = None,
 ) -> tuple[LogFrames, AreaSplit]:
     """Lane frames and their area split (before dropping: ``split.report()`` says what each split keeps).
 
     ``log_id`` defaults to ``"<map's log id or name>-lanes"``. With ``drop_buffer`` the frames in the
-    buffer between train and val areas are left out of the returned frames.
+    buffer between train and val areas are left out of the returned frames. ``official_split``: when the
+    map's log has an official split (an Argoverse 2 ``val`` log, say), every frame takes it and no area
+    split is made.
     """
     x, y, yaw, _lane = sample_lane_poses(hd_map, spacing_m)
-    split = area_split(
-        x, y, tile_m=split_tile_m, val_fraction=split_val_fraction, seed=split_seed, buffer_m=window.half_diagonal_m
-    )
+    if official_split is not None:
+        labels = np.full(x.shape[0], official_split, dtype=object)
+        split = AreaSplit(labels=labels, keep=np.ones(x.shape[0], bool), tile_m=float(split_tile_m),
+                          val_fraction=float("nan"), seed=int(split_seed), buffer_m=0.0)
+    else:
+        split = area_split(
+            x, y, tile_m=split_tile_m, val_fraction=split_val_fraction, seed=split_seed, buffer_m=window.half_diagonal_m
+        )
     keep = split.keep if drop_buffer else np.ones(x.shape[0], dtype=bool)
     x, y, yaw = x[keep], y[keep], yaw[keep]
     n = int(x.shape[0])
@@ -132,6 +140,7 @@ def lane_frames(
     split_val_fraction: float = 0.2,
     split_seed: int = 0,
     log_id: str | None = None,
+    official_split: str | None = None,
 ) -> LogFrames:
     """Frames along the map's lanes, area-split, buffer frames dropped (see the module docstring)."""
     frames, _ = sample_lane_frames(
@@ -142,5 +151,6 @@ def lane_frames(
         split_val_fraction=split_val_fraction,
         split_seed=split_seed,
         log_id=log_id,
+        official_split=official_split,
     )
     return frames

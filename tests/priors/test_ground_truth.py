@@ -168,3 +168,38 @@ def test_render_picture(log, tmp_path):
     # Every class's colour is drawn.
     for rgb in ELEMENT_PALETTE_RGB:
         assert (img.reshape(-1, 3) == np.array(rgb[::-1], np.uint8)).all(axis=1).any()
+
+
+def _square_map(ring: np.ndarray, closed_polygon: bool = True):
+    from priorkit.geometry.projection import transverse_mercator_crs
+    from priorkit.sources.hd_map import HdMap
+
+    return HdMap.from_layers(
+        dataset="synthetic", name="square", source_path=Path("square.json"), crs=transverse_mercator_crs(40.0, -80.0),
+        dividers=[], ped_crossings=[ring] if closed_polygon else [], boundaries=[], lanes=[], lane_two_way=[],
+        lane_ids=[], roads=[], drivable=shapely.box(-100, -100, 100, 100), attribution=(),
+    )
+
+
+def test_ring_starting_inside_the_window_is_one_piece():
+    # A 20 m x 40 m ring starting at the ego, running out of the window through its right edge and back.
+    ring = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, -40.0], [-10.0, -40.0], [-10.0, 0.0], [0.0, 0.0]])
+    hd = _square_map(ring)
+    gt = GroundTruthBuilder.for_log(hd, WINDOW).extract(Pose(0, 0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert gt.count == 1
+    piece = gt.coords[gt.offsets[0] : gt.offsets[1]]
+    np.testing.assert_allclose(piece[0], [-10.0, -15.0])
+    np.testing.assert_allclose(piece[-1], [10.0, -15.0])
+    assert piece_lengths(piece.astype(np.float64), np.array([0, len(piece)]))[0] == pytest.approx(15 + 10 + 10 + 15)
+
+
+def test_map_pickles_for_worker_processes(log):
+    import pickle
+
+    frames, hd = log
+    again = pickle.loads(pickle.dumps(hd))
+    pose = frames.pose(7)
+    a = GroundTruthBuilder.for_log(hd, WINDOW).extract(pose)
+    b = GroundTruthBuilder.for_log(again, WINDOW).extract(pose)
+    np.testing.assert_array_equal(a.coords, b.coords)
+    np.testing.assert_array_equal(a.classes, b.classes)

@@ -109,3 +109,13 @@ def test_describe_is_json_with_attribution(log):
     assert d["attribution"] == ["Argoverse 2 data, CC BY-NC-SA 4.0"]
     assert d["perturbation"]["sigma_x_m"] == 1.0
     assert HdPrior.for_log(None, WINDOW).describe()["attribution"] == []
+
+
+def test_bad_perturbation_is_a_config_error(log):
+    from priorkit.errors import ConfigError
+
+    _, hd = log
+    with pytest.raises(ConfigError, match="dropout"):
+        HdPrior.for_log(hd, WINDOW, HdPerturbation(dropout=1.5))
+    with pytest.raises(ConfigError, match="sigma_x_m"):
+        HdPrior.for_log(hd, WINDOW, HdPerturbation(sigma_x_m=-1.0))

@@ -86,3 +86,8 @@ def test_two_way_lanes_give_both_directions():
     assert sorted(np.round(yaw[lane == 0], 6).tolist()) == [-np.round(np.pi, 6)] * 10 + [0.0] * 10
     assert (yaw[lane == 1] == 0).all()
     np.testing.assert_allclose(np.sort(x[lane == 1]), np.arange(0.0, 100.0, 10.0))
+
+
+def test_official_split_overrides_the_area_split(hd):
+    frames, split = sample_lane_frames(hd, 4.0, official_split="val")
+    assert set(frames.split) == {"val"} and split.report()["dropped"] == 0
