@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_satellite.py [--frames 3000] [--tile 512] [--encoding jpeg]
 
 Both paths run in one process on one core (OpenCV limited to one thread), from decoded tiles already in
-memory (the LRU is warmed by a first pass), and both encode the canvas the same way:
+memory (the LRU is warmed by a first pass), and both encode the canvas the same way. Each is timed over
+``--repeats`` passes; the best pass is the headline figure (the median is printed beside it):
 
 - priorkit: ``SatellitePrior.extract`` (corner range + margin, one ``cv2.warpAffine``).
 - baseline "naive-pil-rotate": stitch the 3 x 3 block of tiles around the ego's tile, rotate the whole
@@ -85,6 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--baseline-frames", type=int, default=150)
     ap.add_argument("--tile", type=int, default=512, choices=(256, 512))
     ap.add_argument("--encoding", default="jpeg", choices=("jpeg", "png"))
+    ap.add_argument("--repeats", type=int, default=3, help="timed passes; the best is reported")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     window = EgoWindow()
@@ -111,20 +113,25 @@ def main(argv: list[str] | None = None) -> dict:
         prior = SatellitePrior(cfg, window, crs, cache_dir, lru_tiles=max(64, len(needed) + 8))
         for p in poses:  # warm the decoded-tile LRU
             prior.extract(p)
-        t0 = time.perf_counter()
-        n_bytes = 0
-        for p in poses:
-            n_bytes += len(prior.extract(p).data)
-        fast_s = time.perf_counter() - t0
+        fast_runs = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            for p in poses:
+                prior.extract(p)
+            fast_runs.append(time.perf_counter() - t0)
+        fast_s = min(fast_runs)
         decoded = {t: decode_tile(cache.lookup(*t), args.tile) for t in needed}
         base_poses = poses[:: max(1, len(poses) // args.baseline_frames)][: args.baseline_frames]
         q = cfg.jpeg_quality
         for p in base_poses[:5]:
             baseline_extract(decoded, p, window, crs, args.tile, q)
-        t0 = time.perf_counter()
-        for p in base_poses:
-            baseline_extract(decoded, p, window, crs, args.tile, q)
-        base_s = time.perf_counter() - t0
+        base_runs = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            for p in base_poses:
+                baseline_extract(decoded, p, window, crs, args.tile, q)
+            base_runs.append(time.perf_counter() - t0)
+        base_s = min(base_runs)
     fast_fps = len(poses) / fast_s
     base_fps = len(base_poses) / base_s
     result = {
@@ -135,9 +142,11 @@ def main(argv: list[str] | None = None) -> dict:
         "priorkit_frames": len(poses),
         "priorkit_frames_per_s": round(fast_fps, 1),
         "priorkit_us_per_frame": round(1e6 / fast_fps, 1),
+        "priorkit_frames_per_s_median": round(len(poses) / sorted(fast_runs)[len(fast_runs) // 2], 1),
         "baseline": "naive-pil-rotate (3x3 stitch, PIL rotate whole mosaic, crop, resize, encode)",
         "baseline_frames": len(base_poses),
         "baseline_frames_per_s": round(base_fps, 1),
+        "baseline_frames_per_s_median": round(len(base_poses) / sorted(base_runs)[len(base_runs) // 2], 1),
         "speedup": round(fast_fps / base_fps, 1),
         "targets": {"frames_per_s": 4000, "speedup": 50},
     }
