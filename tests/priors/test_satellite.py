@@ -205,3 +205,29 @@ def test_describe_has_provider_tileset_zoom_attribution(server, tmp_path):
     import json
 
     json.dumps(d)
+
+
+@pytest.mark.parametrize("tile", [256, 512])
+def test_plan_and_extract_agree_on_the_tiles_for_random_poses(tmp_path, tile):
+    """A folder holding exactly the plan's tiles serves every frame: extract never needs one more."""
+    from servers import coord_tile_png
+
+    rng = np.random.default_rng(tile)
+    crs = PLACES["helsinki"][0]
+    n = 40
+    x, y = rng.uniform(-3000, 3000, n), rng.uniform(-3000, 3000, n)
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    cfg = SatelliteConfig(tiles=f"dir:{tmp_path / 'tiles'}", encoding="png", tile_size_px=tile)
+    (tmp_path / "tiles").mkdir()
+    plan = plan_tiles(cfg, WINDOW, crs, x, y, yaw, tmp_path)
+    assert plan.cached == 0 and plan.not_found == len(plan.tiles) and plan.requests == ()
+    for z, tx, ty in plan.tiles:
+        p = tmp_path / "tiles" / str(z) / str(tx) / f"{ty}.png"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(coord_tile_png(z, tx, ty, tile))
+    prior = SatellitePrior(cfg, WINDOW, crs, tmp_path, lru_tiles=8)
+    lon, lat = crs.to_lonlat(x, y)
+    for i in range(n):
+        pose = Pose(i, i, float(x[i]), float(y[i]), float(yaw[i]), float(lon[i]), float(lat[i]))
+        assert isinstance(prior.extract(pose), EncodedImage), i
+    assert plan_tiles(cfg, WINDOW, crs, x, y, yaw, tmp_path).cached == len(plan.tiles)
