@@ -160,6 +160,20 @@ def _image_format(data: bytes) -> str:
 
 
 # ------------------------------------------------------------------------------------------- writer
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n >= 0x80:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _ld(field_number: int, payload: bytes) -> bytes:
+    """A length-delimited protobuf field."""
+    return _varint(field_number << 3 | 2) + _varint(len(payload)) + payload
+
+
 class _MessageBuilder:
     """Builds the protobuf messages of one frame (templates made once per shard)."""
 
@@ -198,6 +212,7 @@ class _MessageBuilder:
         self.names = {"sd": sd_names, "hd": el_names, "gt": el_names}
         self.colors = {"sd": colors(sd_pal), "hd": colors(el_pal), "gt": colors(el_pal)}
         self.grey = Color(r=0.5, g=0.5, b=0.5, a=1.0)
+        self._prepare_wire()
 
     def stamp(self, t_ns: int) -> Any:
         return self.Timestamp(seconds=t_ns // 1_000_000_000, nanos=t_ns % 1_000_000_000)
@@ -216,11 +231,10 @@ class _MessageBuilder:
             timestamp=stamp, frame_id=EGO_FRAME, latitude=lat, longitude=lon, altitude=0.0
         ).SerializeToString()
 
-    def scene(self, stamp: Any, kind: str, lines: list[np.ndarray], classes: np.ndarray) -> bytes:
-        """SceneUpdate: delete-all, then one entity per polyline (its points [K, 2] float32, ego frame)."""
+    def scene_reference(self, stamp: Any, kind: str, lines: list[np.ndarray], classes: np.ndarray) -> bytes:
+        """The SceneUpdate built with the protobuf API (slow; the reference :meth:`scene` is tested against)."""
         names, palette = self.names[kind], self.colors[kind]
         Point3, KV, Line = self.Point3, self.KeyValuePair, self.LinePrimitive
-        thickness = _LINE_THICKNESS_M[kind]
         entities = []
         cls_list = classes.tolist()
         for i, pts in enumerate(lines):
@@ -241,7 +255,7 @@ class _MessageBuilder:
                         Line(
                             type=0,  # LINE_STRIP
                             pose=self.identity,
-                            thickness=thickness,
+                            thickness=_LINE_THICKNESS_M[kind],
                             points=[Point3(x=x, y=y) for x, y in pts.tolist()],
                             color=palette[c] if known else self.grey,
                         )
@@ -252,6 +266,73 @@ class _MessageBuilder:
             deletions=[self.Deletion(timestamp=stamp, type=1)],  # ALL
             entities=entities,
         ).SerializeToString()
+
+    def _prepare_wire(self) -> None:
+        """Field numbers (from the descriptors) and the constant byte strings of :meth:`scene`."""
+
+        def no(message: Any, name: str) -> int:
+            return int(message.DESCRIPTOR.fields_by_name[name].number)
+
+        E, L, P3, KV = self.SceneEntity, self.LinePrimitive, self.Point3, self.KeyValuePair
+        U = self.cls["foxglove.SceneUpdate"]
+        self.f_deletions, self.f_entities = no(U, "deletions"), no(U, "entities")
+        self.f_ts, self.f_id, self.f_meta, self.f_lines = no(E, "timestamp"), no(E, "id"), no(E, "metadata"), no(E, "lines")
+        self.entity_const = _ld(no(E, "frame_id"), EGO_FRAME.encode()) + _varint(no(E, "frame_locked") << 3) + b"\x01"
+        self.kv_key, self.kv_value = no(KV, "key"), no(KV, "value")
+        self.point_dtype = np.dtype([("tag", "u1"), ("len", "u1"), ("kx", "u1"), ("x", "<f8"), ("ky", "u1"), ("y", "<f8")])
+        assert self.point_dtype.itemsize == 20
+        self.point_tags = (no(L, "points") << 3 | 2, 18, no(P3, "x") << 3 | 1, no(P3, "y") << 3 | 1)
+        self.line_head: dict[str, list[bytes]] = {}
+        self.class_meta: dict[str, list[bytes]] = {}
+        for kind, names in self.names.items():
+            heads, metas = [], []
+            for c, colour in enumerate([*self.colors[kind], self.grey]):
+                heads.append(
+                    L(type=0, pose=self.identity, thickness=_LINE_THICKNESS_M[kind], color=colour).SerializeToString()
+                )
+                if c < len(names):
+                    metas.append(self._kv("class", names[c]) + self._kv("class_id", str(c)))
+            self.line_head[kind], self.class_meta[kind] = heads, metas
+
+    def _kv(self, key: str, value: str) -> bytes:
+        return _ld(self.f_meta, _ld(self.kv_key, key.encode()) + _ld(self.kv_value, value.encode()))
+
+    def scene(self, stamp: Any, kind: str, points: np.ndarray, counts: np.ndarray, classes: np.ndarray) -> bytes:
+        """SceneUpdate of one frame, encoded straight to protobuf wire format (same message as
+        :meth:`scene_reference`): delete-all, then one entity per polyline / element in ``base_link``.
+
+        ``points`` [V, 2] float32: the polylines' vertices one after another; ``counts`` [K] vertices each.
+        """
+        stamp_bytes = stamp.SerializeToString()
+        parts = [_ld(self.f_deletions, self.Deletion(timestamp=stamp, type=1).SerializeToString())]
+        n = int(counts.shape[0])
+        if n:
+            wire = np.empty(points.shape[0], self.point_dtype)
+            wire["tag"], wire["len"], wire["kx"], wire["ky"] = self.point_tags
+            wire["x"], wire["y"] = points[:, 0], points[:, 1]
+            buf = wire.tobytes()
+            stamp_field = _ld(self.f_ts, stamp_bytes)
+            heads, metas, names = self.line_head[kind], self.class_meta[kind], self.names[kind]
+            cls_list = classes.tolist()
+            off = 0
+            for i, k in enumerate(counts.tolist()):
+                c = int(cls_list[i]) if i < len(cls_list) else -1
+                known = 0 <= c < len(names)
+                line = (heads[c] if known else heads[-1]) + buf[20 * off : 20 * (off + k)]
+                off += k
+                meta = metas[c] if known else self._kv("class", "unknown") + self._kv("class_id", str(c))
+                entity = b"".join(
+                    (
+                        stamp_field,
+                        self.entity_const,
+                        _ld(self.f_id, f"{kind}/{i}".encode()),
+                        meta,
+                        self._kv("index", str(i)),
+                        _ld(self.f_lines, line),
+                    )
+                )
+                parts.append(_ld(self.f_entities, entity))
+        return b"".join(parts)
 
     def image(self, stamp: Any, data: bytes) -> bytes:
         return self.cls["foxglove.CompressedImage"](
@@ -340,13 +421,14 @@ def write_mcap_shard(
                     put("/gps", build.gps(stamp, scalars["lat"][r], scalars["lon"][r]))
                     for kind in ("hd", "sd"):
                         v = vec[kind]
-                        rows = v.values[v.offsets[r] : v.offsets[r + 1]].reshape(-1, p2 // 2, 2)
+                        pts = v.values[v.offsets[r] : v.offsets[r + 1]].reshape(-1, 2)
+                        counts = np.full(v.offsets[r + 1] - v.offsets[r], p2 // 2)
                         c = cls[kind].values[cls[kind].offsets[r] : cls[kind].offsets[r + 1]]
-                        put(_VECTOR_TOPICS[kind], build.scene(stamp, kind, list(rows), c))
+                        put(_VECTOR_TOPICS[kind], build.scene(stamp, kind, pts, counts, c))
                     e0, e1 = gt_rows[r], gt_rows[r + 1]
-                    lines = [gt_verts[gt_elems[m] : gt_elems[m + 1]] for m in range(e0, e1)]
+                    pts = gt_verts[gt_elems[e0] : gt_elems[e1]]
                     c = cls["gt"].values[cls["gt"].offsets[r] : cls["gt"].offsets[r + 1]]
-                    put("/gt/map", build.scene(stamp, "gt", lines, c))
+                    put("/gt/map", build.scene(stamp, "gt", pts, np.diff(gt_elems[e0 : e1 + 1]), c))
                     for kind, topic in _IMAGE_TOPICS.items():
                         data = images[kind][r]
                         if data is not None:

@@ -182,3 +182,27 @@ def test_foxglove_layout_shows_the_shard_topics() -> None:
         return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
 
     assert sorted(leaves(layout["layout"])) == sorted(panels)
+
+
+def test_wire_encoded_scene_equals_the_protobuf_api(shardgen) -> None:
+    """The fast SceneUpdate encoder gives the message the protobuf API builds (unknown classes included)."""
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    from priorkit.shards.mcap import _MessageBuilder
+
+    build = _MessageBuilder(shardgen.metadata_for("x"))
+    stamp = build.stamp(1_700_000_000_123_456_789)
+    rng = np.random.default_rng(0)
+    for kind, n_classes in (("sd", 8), ("hd", 3), ("gt", 3)):
+        counts = rng.integers(1, 15, 6)
+        pts = rng.normal(0, 10, (int(counts.sum()), 2)).astype(np.float32)
+        pts[0] = 0.0  # zeros are written explicitly, and read back the same
+        classes = np.array([0, n_classes - 1, 1, 99, -1, 2], np.int8)
+        lines = np.split(pts, np.cumsum(counts)[:-1])
+        fast = SceneUpdate.FromString(build.scene(stamp, kind, pts, counts, classes))
+        ref = SceneUpdate.FromString(build.scene_reference(stamp, kind, lines, classes))
+        assert fast == ref
+    empty = build.scene(stamp, "sd", np.zeros((0, 2), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int8))
+    assert SceneUpdate.FromString(empty) == SceneUpdate.FromString(
+        build.scene_reference(stamp, "sd", [], np.zeros(0, np.int8))
+    )
