@@ -1,0 +1,183 @@
+"""All four priors and the ground truth, end to end through the CLI, against loopback servers.
+
+The demo log's frames; OSM from an Overpass-compatible server and tiles from an XYZ server, both on
+127.0.0.1 and answering from real data (the Pittsburgh extract) or tiles the tests make.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from priorkit.cli import app
+from priorkit.render import decode_image
+from priorkit.shards.manifest import load_manifest
+from priorkit.shards.mcap import read_mcap_shard
+
+ROOT = Path(__file__).parents[1]
+DATA = ROOT / "examples/pittsburgh/data"
+LOG = DATA / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
+sys.path.append(str(Path(__file__).resolve().parent))
+from servers import OverpassServer, TileServer  # noqa: E402
+
+TOKEN = "pk.FAKE-TOKEN-4f9a1c77e2"
+runner = CliRunner()
+
+
+def _config(tmp_path: Path, overpass: str, tiles: str, extra: str = "") -> Path:
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        f"""
+[frames]
+source = "av2"
+logs = ["{LOG}"]
+[sd]
+overpass = "{overpass}"
+[hd]
+{extra}
+[satellite]
+tiles = "{tiles}"
+tile_size_px = 512
+encoding = "png"
+requests_per_second = 200.0
+[output]
+format = ["parquet", "mcap"]
+frames_per_shard = 80
+[cache]
+dir = "cache"
+"""
+    )
+    return cfg
+
+
+def _rows(out: Path) -> list[dict]:
+    manifest = load_manifest(out)
+    rows = []
+    for name in sorted(n for n in manifest.shards if n.endswith(".parquet")):
+        rows += pq.read_table(out / name).to_pylist()
+    return rows
+
+
+def test_plan_fetch_extract_with_every_prior(tmp_path, monkeypatch):
+    monkeypatch.delenv("MAPBOX_ACCESS_TOKEN", raising=False)
+    with OverpassServer(DATA / "pittsburgh.osm.pbf") as overpass, TileServer(token=TOKEN) as tiles:
+        cfg = _config(tmp_path, overpass.endpoint, tiles.template(with_token=True))
+        # Before fetch: plan says what is missing; extract runs offline and records why priors are absent.
+        plan = runner.invoke(app, ["plan", str(cfg), "--json"])
+        assert plan.exit_code == 0, plan.output
+        entry = json.loads(plan.stdout.strip().splitlines()[0])
+        assert entry["sd"]["cached"] is False and entry["sd"]["reason"] == "OSM not fetched (run priorkit fetch)"
+        assert entry["satellite"]["tiles_missing"] == entry["satellite"]["tiles_needed"] > 0
+        # 512 px tiles at 40.44° N: z 18 gives 156543.034·cos(40.44°)/2^18/2 = 0.227 m/px <= 0.3, z 17 0.45
+        assert entry["satellite"]["zooms"] == [18]
+        assert TOKEN not in plan.output
+        out = tmp_path / "out"
+        offline = runner.invoke(app, ["extract", str(cfg), "--out", str(out)])
+        assert offline.exit_code == 0, offline.output
+        rows = _rows(out)
+        assert {r["absent_reason"]["sd"] for r in rows} == {"OSM not fetched (run priorkit fetch)"}
+        assert {r["absent_reason"]["satellite"] for r in rows} == {"tile not cached"}
+        assert all(r["present"]["hd"] and r["present"]["gt"] for r in rows)
+        assert overpass.requests_for("/api/interpreter") == 0 and tiles.requests_for("/") == 0
+
+        # fetch: a missing token stops at once with a message about it.
+        no_token = runner.invoke(app, ["fetch", str(cfg)])
+        assert no_token.exit_code == 1 and "token" in no_token.output.lower()
+        fetched = runner.invoke(app, ["fetch", str(cfg), "--token", TOKEN, "--json"])
+        assert fetched.exit_code == 0, fetched.output
+        report = json.loads(fetched.stdout.strip().splitlines()[0])
+        assert report["tiles"]["done"] == entry["satellite"]["tiles_needed"] and report["tiles"]["failed"] == []
+        sent_osm, sent_tiles = overpass.requests_for("/api/interpreter"), tiles.requests_for("/")
+        assert sent_osm >= 1 and sent_tiles == report["tiles"]["done"]
+        # A second fetch sends nothing.
+        again = runner.invoke(app, ["fetch", str(cfg), "--token", TOKEN, "--json"])
+        assert again.exit_code == 0
+        assert overpass.requests_for("/api/interpreter") == sent_osm and tiles.requests_for("/") == sent_tiles
+        replan = json.loads(runner.invoke(app, ["plan", str(cfg), "--json"]).stdout.strip().splitlines()[0])
+        assert replan["sd"]["cached"] is True and replan["satellite"]["tiles_missing"] == 0
+
+    # Extract from the cache alone (servers are gone): every prior present in every frame.
+    done = runner.invoke(app, ["extract", str(cfg), "--out", str(out), "--overwrite"])
+    assert done.exit_code == 0, done.output
+    rows = _rows(out)
+    assert len(rows) == 160
+    for r in rows:
+        assert all(r["present"].values()), r["absent_reason"]
+        assert len(r["sd_class"]) > 0 and len(r["hd_class"]) > 0 and len(r["gt_class"]) > 0
+        assert set(r["hd_class"]) == {2}
+    sat = decode_image(__import__("priorkit").EncodedImage(rows[0]["satellite"], "png"))
+    assert sat.shape == (200, 100, 3)
+    # The MCAP shards hold exactly what the Parquet shards hold.
+    manifest = load_manifest(out)
+    for name in sorted(n for n in manifest.shards if n.endswith(".mcap")):
+        table, md = read_mcap_shard(out / name)
+        twin = pq.read_table(out / name.replace(".mcap", ".parquet"))
+        assert table.to_pylist() == twin.to_pylist()
+    valid = runner.invoke(app, ["validate", str(out)])
+    assert valid.exit_code == 0 and "ok" in valid.output
+    # The token is nowhere: not in a shard, the manifest, a cache file name or content.
+    for path in list(out.rglob("*")) + list((tmp_path / "cache").rglob("*")):
+        assert TOKEN not in str(path)
+        if path.is_file():
+            assert TOKEN.encode() not in path.read_bytes()
+    md = pq.ParquetFile(out / sorted(n for n in manifest.shards if n.endswith(".parquet"))[0]).schema_arrow.metadata
+    sources = json.loads(md[b"priorkit"])["sources"]
+    assert sources["satellite"]["zooms"] == [18] and sources["sd"]["endpoint"].startswith("http://127.0.0.1")
+    png = tmp_path / "frame.png"
+    assert runner.invoke(app, ["render", str(out), "--frame", "10", "--out", str(png)]).exit_code == 0
+
+
+def test_perturbed_hd_prior_records_its_offset(tmp_path):
+    cfg = tmp_path / "perturbed.toml"
+    cfg.write_text(
+        f"""
+[frames]
+source = "av2"
+logs = ["{LOG}"]
+[hd.perturb]
+sigma_x_m = 1.0
+sigma_y_m = 0.5
+sigma_theta_rad = 0.02
+seed = 7
+"""
+    )
+    for name in ("a", "b"):
+        assert runner.invoke(app, ["extract", str(cfg), "--out", str(tmp_path / name)]).exit_code == 0
+    a, b = _rows(tmp_path / "a"), _rows(tmp_path / "b")
+    offsets = np.array([[r["hd_offset"]["x_m"], r["hd_offset"]["y_m"], r["hd_offset"]["theta_rad"]] for r in a])
+    assert offsets.shape == (160, 3)
+    assert 0.6 < offsets[:, 0].std() < 1.4 and 0.3 < offsets[:, 1].std() < 0.7
+    assert [r["hd_offset"] for r in a] == [r["hd_offset"] for r in b]  # seeded: the same every run
+    assert all(r["present"]["gt"] for r in a)
+
+
+def test_lane_frames_give_thousands_of_split_frames(tmp_path):
+    # The demo map's lanes sampled every metre: 4,179 poses; the area split (100 m tiles, a 33.5 m buffer
+    # between train and val so no val window overlaps a train one) keeps 1,126 train and 784 val frames.
+    cfg = tmp_path / "lanes.toml"
+    cfg.write_text(
+        f"""
+[frames]
+source = "lanes"
+logs = ["{LOG}"]
+lane_spacing_m = 1.0
+[sd]
+osm = "{DATA / 'pittsburgh.osm.pbf'}"
+[hd]
+[output]
+frames_per_shard = 1000
+"""
+    )
+    result = runner.invoke(app, ["extract", str(cfg), "--out", str(tmp_path / "out"), "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(runner.invoke(app, ["inspect", str(tmp_path / "out"), "--json"]).stdout)
+    assert summary["frames"] == 1126 + 784
+    assert summary["frame_sources"] == {"lanes": summary["frames"]}
+    assert summary["splits"] == {"train": 1126, "val": 784}
+    assert summary["presence"]["hd"] == {"present": summary["frames"]}
