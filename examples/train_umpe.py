@@ -4,7 +4,7 @@ Learned BEV queries stand in for a sensor BEV; UMPE fuses the frame's priors int
 predicts the ground-truth map raster (divider, ped_crossing, boundary) rendered from ``gt_points`` /
 ``gt_class`` / ``gt_mask``. SourceDropout drops sources during training so one model serves every subset.
 
-    python examples/train_umpe.py out/demo --steps 300 --channels 64 --out runs/umpe
+    python examples/train_umpe.py out/demo --steps 200 --channels 64 --out runs/umpe
     python examples/train_umpe.py out/demo --eval-only runs/umpe/umpe.safetensors
 
 It logs loss and per-class IoU, saves and loads checkpoints (the state_dict in safetensors, plus a JSON
@@ -63,12 +63,15 @@ def make_dataset(shard_dir: str | Path, max_polylines: int = 128):  # -> priorki
 
 
 def split_indices(dataset: Sequence[Mapping[str, object]], val_fraction: float = 0.2) -> tuple[list[int], list[int]]:
-    """(train, val) indices: by the samples' ``split`` key when the dataset exposes one per sample through
-    an attribute ``splits``, else two contiguous blocks."""
+    """(train, val) indices: by the dataset's per-sample ``splits`` ("train" vs "val" / "test") when it has
+    both, else two contiguous blocks (the last ``val_fraction`` of the frames for validation)."""
     n = len(dataset)
-    splits = getattr(dataset, "splits", None)
-    if splits is not None and len(splits) == n and {"train", "val"} <= set(splits):
-        return ([i for i, s in enumerate(splits) if s == "train"], [i for i, s in enumerate(splits) if s == "val"])
+    splits = list(getattr(dataset, "splits", None) or [])
+    if len(splits) == n:
+        train = [i for i, s in enumerate(splits) if s == "train"]
+        val = [i for i, s in enumerate(splits) if s in ("val", "validation", "test")]
+        if train and val:
+            return train, val
     n_val = max(1, int(round(n * val_fraction))) if n > 1 else 0
     return list(range(n - n_val)), list(range(n - n_val, n))
 
@@ -192,7 +195,7 @@ def _metric_to_cells(grid: BevGrid, pts: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def perturb_hd(batch: Batch, max_shift_m: float, max_rot_rad: float, generator: torch.Generator) -> Batch:
     """A copy of ``batch`` whose HD polylines are moved by a random rigid motion per frame."""
-    if max_shift_m <= 0 and max_rot_rad <= 0:
+    if (max_shift_m <= 0 and max_rot_rad <= 0) or not isinstance(batch.get("hd_points"), Tensor):
         return batch
     pts = batch["hd_points"]
     b = pts.shape[0]  # type: ignore[union-attr]
@@ -202,6 +205,22 @@ def perturb_hd(batch: Batch, max_shift_m: float, max_rot_rad: float, generator: 
     r = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
     moved = torch.einsum("bij,bnpj->bnpi", r, pts) + shift[:, None, None, :]  # type: ignore[arg-type]
     return dict(batch, hd_points=moved)
+
+
+def downsample_rasters(batch: Batch, factor: int) -> Batch:
+    """A copy of ``batch`` with its rasters shrunk by ``factor`` (area average for the satellite, nearest
+    for the SD raster so its palette stays exact): the example's coarser BEV grid, at a quarter of the
+    backbone's cost per halving."""
+    if factor <= 1:
+        return batch
+    out = dict(batch)
+    for key, mode in (("satellite", "area"), ("sd_raster", "nearest")):
+        img = batch.get(key)
+        if isinstance(img, Tensor):
+            size = (img.shape[-2] // factor, img.shape[-1] // factor)
+            small = F.interpolate(img.float(), size=size, mode=mode)
+            out[key] = small.round().clamp(0, 255).to(torch.uint8)
+    return out
 
 
 def mask_priors(batch: Batch, subset: Sequence[bool]) -> Batch:
@@ -217,7 +236,7 @@ class TrainConfig:
 
     channels: int = 64
     bev_downsample: int = 2
-    steps: int = 300
+    steps: int = 200
     batch_size: int = 4
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -383,6 +402,7 @@ def train(
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     stage1 = max(1, int(steps * cfg.stage1_fraction))
     losses: list[float] = []
+    frames_with_gt = 0
     meter = IoUMeter()
     start = time.perf_counter()
     model.train()
@@ -391,8 +411,10 @@ def train(
         batch = perturb_hd(batch, cfg.hd_perturb_m, cfg.hd_perturb_rad, gen)
         if dropout is not None:
             batch = dropout(batch)  # type: ignore[operator]
+        batch = downsample_rasters(batch, cfg.bev_downsample)
         target = render_gt_raster(batch, model.config.grid, cfg.line_width_m)
         valid = batch["gt_present"].bool()  # type: ignore[union-attr]
+        frames_with_gt += int(valid.sum())
         logits, aux = model(batch)
         loss = map_loss(logits, target, valid) + aux
         opt.zero_grad(set_to_none=True)
@@ -405,6 +427,9 @@ def train(
             log(f"step {step:5d}  loss {losses[-1]:.4f}  alpha {alpha:.2f}  "
                 + "  ".join(f"{k} {v:.3f}" for k, v in ious.items()))
             meter = IoUMeter()
+    if frames_with_gt == 0:
+        log("warning: no training frame had ground truth (gt_present); only the SE(2) regulariser was "
+            "trained. Extract the shards with the [hd] section configured.")
     train_iou = meter.iou()
     ckpt = save_checkpoint(Path(out_dir) / "umpe.safetensors", model, cfg, steps) if out_dir else None
     return TrainResult(model=model, losses=losses, train_iou=train_iou, checkpoint=ckpt,
@@ -428,6 +453,7 @@ def evaluate_subsets(model: PriorOnlyMapper, batches: Iterable[Batch], train_cfg
     for i, batch in enumerate(batches):
         batch = perturb_hd(batch, train_cfg.hd_perturb_m, train_cfg.hd_perturb_rad,
                            torch.Generator().manual_seed(10_000 + i))
+        batch = downsample_rasters(batch, train_cfg.bev_downsample)
         target = render_gt_raster(batch, model.config.grid, train_cfg.line_width_m)
         valid = batch["gt_present"].bool()  # type: ignore[union-attr]
         for s in subsets:
@@ -452,7 +478,7 @@ def format_subset_table(rows: Sequence[tuple[tuple[bool, ...], dict[str, float]]
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("shards", help="directory (or manifest) of priorkit shards")
-    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--channels", type=int, default=64)
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--lr", type=float, default=1e-3)

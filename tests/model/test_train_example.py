@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
+import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -33,13 +34,24 @@ def example() -> ModuleType:
     return _load_example()
 
 
-def _demo_shards() -> Path | None:
-    """Real shards for the test: $PRIORKIT_DEMO_SHARDS, else tests/data/shards, else out/demo."""
+def _demo_shards(tmp_dir: Path) -> Path | None:
+    """Real shards for the test: $PRIORKIT_DEMO_SHARDS, else tests/data/shards, else out/demo, else the
+    bundled demo config extracted into ``tmp_dir`` (offline, well under a minute)."""
     candidates = [os.environ.get("PRIORKIT_DEMO_SHARDS"), REPO / "tests" / "data" / "shards", REPO / "out" / "demo"]
     for cand in candidates:
         if cand and Path(cand).exists() and any(Path(cand).glob("**/*.parquet")):
             return Path(cand)
-    return None
+    demo = REPO / "examples" / "pittsburgh" / "demo.toml"
+    if not demo.exists():
+        return None
+    cmd = [sys.executable, "-m", "priorkit.cli", "extract", str(demo), "--out", str(tmp_dir / "demo")]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=180, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if done.returncode != 0 or not any((tmp_dir / "demo").glob("*.parquet")):
+        return None
+    return tmp_dir / "demo"
 
 
 def _fast_config(example: ModuleType) -> object:
@@ -78,9 +90,10 @@ def test_overfits_one_fixed_batch_of_real_shards(example: ModuleType, tmp_path: 
     tk = pytest.importorskip("priorkit.torch")
     if not all(hasattr(tk, name) for name in ("PriorDataset", "collate_priors")):
         pytest.skip("priorkit.torch has no PriorDataset / collate_priors yet")
-    shards = _demo_shards()
+    shards = _demo_shards(tmp_path)
     if shards is None:
-        pytest.skip("no demo shards (set PRIORKIT_DEMO_SHARDS or extract examples/pittsburgh/demo.toml to out/demo)")
+        pytest.skip("no demo shards (set PRIORKIT_DEMO_SHARDS, or make `priorkit extract "
+                    "examples/pittsburgh/demo.toml` work offline)")
     batch = example.fixed_batch_from_shards(shards, batch_size=2, seed=0)
     if not bool(batch["gt_present"].any()):
         pytest.skip("the demo shards carry no ground truth yet")
