@@ -29,14 +29,7 @@ import numpy as np
 
 from priorkit.config import EgoWindow, SatelliteConfig
 from priorkit.geometry.projection import LogCRS
-from priorkit.geometry.tiles import (
-    MAX_LAT_DEG,
-    canvas_corners_uv,
-    choose_zoom,
-    lonlat_to_global_px,
-    tile_range,
-    tiles_in_range,
-)
+from priorkit.geometry.tiles import MAX_LAT_DEG, canvas_corners_uv, choose_zoom, tiles_in_range
 from priorkit.priors.base import Absent, EncodedImage, Pose
 from priorkit.sources.tiles import (
     MISSING,
