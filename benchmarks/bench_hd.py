@@ -6,6 +6,8 @@ Argoverse 2 map-archive parse time.
 Frames: the demo log's map sampled along its lanes (``priorkit.sources.lanes``, 2 m), so the windows
 cover the whole map rather than one street. Both paths run in one process on one core; each is timed over several rounds and the best round is
 reported (the median beside it), since a shared machine's load only ever slows a round down.
+Frames per CPU second (process time) are printed too: on a loaded machine they are closer to what
+one free core does.
 ``--tile-map N`` replicates the map N x N times (400 m apart) to show how each path scales with the
 map's size (the baseline intersects every element in every frame; priorkit queries an index).
 
@@ -111,15 +113,18 @@ def main() -> None:
         prior.extract(p)
         gt.extract(p)
     rounds = []
+    cpu_rounds = []
     n_ours = 0
     for _ in range(args.repeat):
         t = time.perf_counter()
+        tc = time.process_time()
         n_ours = 0
         for p in poses:
             v, _ = prior.extract(p)
             e = gt.extract(p)
             n_ours += e.count
         rounds.append(time.perf_counter() - t)
+        cpu_rounds.append(time.process_time() - tc)
     ours_s = min(rounds)
     el = hd.elements
     lines = np.array(
@@ -127,13 +132,16 @@ def main() -> None:
     )
     n_naive_frames = min(args.frames, 1000)
     naive_rounds = []
+    naive_cpu = []
     n_naive = 0
     for _ in range(max(1, args.repeat // 2)):
         t = time.perf_counter()
+        tc = time.process_time()
         n_naive = 0
         for p in poses[:n_naive_frames]:
             n_naive += _naive(lines, el.classes, window, p)
         naive_rounds.append(time.perf_counter() - t)
+        naive_cpu.append(time.process_time() - tc)
     naive_s = min(naive_rounds)
     ours_fps = args.frames / ours_s
     naive_fps = n_naive_frames / naive_s
@@ -146,7 +154,9 @@ def main() -> None:
                 "map_segments": int(el.seg_start.shape[0]),
                 "priorkit_hd_plus_gt_frames_per_s": round(ours_fps, 1),
                 "priorkit_median_round_frames_per_s": round(args.frames / float(np.median(rounds)), 1),
+                "priorkit_frames_per_cpu_s": round(args.frames / min(cpu_rounds), 1),
                 "baseline_naive_shapely_frames_per_s": round(naive_fps, 1),
+                "baseline_frames_per_cpu_s": round(n_naive_frames / min(naive_cpu), 1),
                 "speedup": round(ours_fps / naive_fps, 1),
                 "gt_elements_per_frame": round(n_ours / args.frames, 2),
                 "av2_archive_parse_ms_best": round(min(parse_s) * 1e3, 1),

@@ -232,20 +232,15 @@ class IndexedPolylines:
     def _join_ring_ends(self, pieces: ClippedPieces, x: float, y: float, c: float, s: float, offset: Any) -> ClippedPieces:
         """Join the last and first piece of a closed ring when they meet at the ring's start vertex."""
         par = pieces.parent
-        closed = self.closed[par]
-        candidates = np.unique(par[closed])
-        if candidates.size == 0:
+        k = par.shape[0]
+        parents, first_idx = np.unique(par, return_index=True)
+        _, last_rev = np.unique(par[::-1], return_index=True)
+        last_idx = k - 1 - last_rev
+        cand = (first_idx != last_idx) & self.closed[parents]
+        if not cand.any():
             return pieces
-        first_of = {}
-        last_of = {}
-        for k, p in enumerate(par.tolist()):
-            first_of.setdefault(p, k)
-            last_of[p] = k
         joins: dict[int, int] = {}
-        for p in candidates.tolist():
-            kf, kl = first_of[p], last_of[p]
-            if kf == kl:
-                continue
+        for p, kf, kl in zip(parents[cand].tolist(), first_idx[cand].tolist(), last_idx[cand].tolist()):
             start = self._to_ego(self.coords[self.offsets[p]][None, :], x, y, c, s, offset)[0]
             head = pieces.coords[pieces.offsets[kf]]
             tail = pieces.coords[pieces.offsets[kl + 1] - 1]
