@@ -330,3 +330,12 @@ def test_base_package_imports_without_torch() -> None:
         "assert 'torch' not in sys.modules, 'torch imported by the base package'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_splits_and_mcap_under_two_workers(synth: Path) -> None:
+    pq_ds, mc_ds = PriorDataset(synth, format="parquet"), PriorDataset(synth, format="mcap")
+    want = [r.split for r in _records()] + [r.split for r in _records(2, 40, "log-b")]
+    assert pq_ds.splits == want and mc_ds.splits == want
+    loader = DataLoader(mc_ds, batch_size=16, num_workers=2, collate_fn=collate_priors)
+    frames = [f for batch in loader for f in batch["frame_index"].tolist()]
+    assert frames == list(range(130)) + list(range(40))

@@ -334,9 +334,20 @@ class PriorDataset(Dataset):
     def splits(self) -> list[str | None]:
         """The ``split`` of every sample, in order (reads only that column, once)."""
         if self._splits is None:
+            import pyarrow.parquet as pq
+
             out: list[str | None] = []
-            for u in range(len(self._units)):
-                out.extend(self._block(u).split)
+            for s, shard in enumerate(self.shards):
+                if shard.format == "parquet":
+                    try:
+                        out.extend(pq.read_table(shard.path, columns=["split"]).column("split").to_pylist())
+                    except Exception as exc:  # a damaged file can make pyarrow raise anything
+                        raise ShardError(f"shard {shard.path}: its split column cannot be read ({exc}); "
+                                         f"run `priorkit validate {self.root}`") from None
+                else:
+                    for u, (s2, _g) in enumerate(self._units):
+                        if s2 == s:
+                            out.extend(self._block(u).split)
             self._splits = out
         return self._splits
 
