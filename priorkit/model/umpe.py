@@ -25,7 +25,7 @@ from .fusion import ResidualFusion, alpha_schedule
 from .gating import PresenceGate
 from .raster_encoder import RasterEncoder
 from .se2 import se2_regulariser
-from .vector_encoder import VectorEncoder
+from .vector_encoder import VectorEncoder, VectorTokens
 
 #: Paper's parameter counts (M) over MapTRv2: vector encoder, raster encoder, whole UMPE.
 PAPER_PARAMS_M: dict[str, float] = {"vector": 3.2, "raster": 11.5, "total": 14.5}
@@ -151,8 +151,12 @@ class UMPE(nn.Module):
         return present, any_present
 
     # ---------------------------------------------------------------------------------------- forward
-    def _vector_source(self, src: str, batch: Mapping[str, Tensor], present: Tensor, any_present: bool,
-                       b: int, device: torch.device, dtype: torch.dtype):
+    def _vector_source(
+        self, src: str, batch: Mapping[str, Tensor], present: Tensor, any_present: bool, b: int,
+        device: torch.device, dtype: torch.dtype,
+    ) -> tuple[VectorTokens | None, Tensor, Tensor, Tensor]:
+        """Encode one vector source: (tokens or None when N = 0, effective mask [B, N], SE(2) [B, 3],
+        confidence [B, N]). The mask is the batch's mask and the source's per-sample presence."""
         p = self.config.points_per_polyline
         if not any_present:
             pts = torch.zeros(b, 0, p, 2, device=device, dtype=dtype)

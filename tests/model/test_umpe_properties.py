@@ -329,3 +329,21 @@ def test_parameter_counts_match_the_paper_within_15_percent() -> None:
         measured = counts[group] / 1e6
         assert abs(measured - PAPER_PARAMS_M[group]) <= 0.15 * PAPER_PARAMS_M[group], (group, measured)
     assert counts["total"] == counts["vector"] + counts["raster"]
+
+
+def test_se2_corrections_are_the_identity_at_initialisation(
+    small_config: UMPEConfig,
+    build_model: Callable[..., UMPE],
+    bev_tokens: Callable[..., torch.Tensor],
+    make_batch: Callable[..., dict],
+) -> None:
+    model = build_model(small_config, trained=False)
+    batch = make_batch(small_config, torch.ones(3, 4, dtype=torch.bool), seed=11)
+    with torch.no_grad():
+        out = model(bev_tokens(small_config, 3), batch)
+        enc = model.vector_encoder(batch["hd_points"], batch["hd_class"], batch["hd_mask"], "hd")
+    for src in SOURCES:
+        torch.testing.assert_close(out.se2[src], torch.zeros(3, 3), rtol=0, atol=0)
+    m = batch["hd_mask"]
+    torch.testing.assert_close(enc.points[m], batch["hd_points"][m], rtol=0, atol=0)
+    assert float(out.aux_loss) == 0.0
