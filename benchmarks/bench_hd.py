@@ -16,8 +16,9 @@ map's size (the baseline intersects every element in every frame; priorkit queri
 - baseline "naive-shapely": per frame, build the rotated window polygon and ``shapely.intersection`` it
   with every map element (all boundary rings, dividers and crossing rings, as shapely lines in the log
   CRS), then move the parts into the ego frame and resample the boundaries to P points.
-- parse: ``read_av2_map`` of the demo archive (JSON, painted-divider merge, drivable-area union, road
-  centrelines, STRtree), best of ``--repeat``.
+- parse: ``read_av2_map`` of the demo archive (JSON, painted-divider merge, drivable-area union, lane
+  centrelines, STRtree), best of ``--repeat``; the road centrelines, built on first use by ``align``
+  only, are timed apart.
 
 Targets: >= 2,000 frames/s per core for HD + GT, parse < 100 ms. Not a timed test: prints figures only.
 """
@@ -85,6 +86,14 @@ def _tiled(hd, n: int):
     )
 
 
+def _time_roads(log) -> float:
+    """Time to build the road centrelines (done on first use, by ``align`` only)."""
+    hd = read_av2_map(log.map_path, log.crs)
+    t = time.perf_counter()
+    hd.road_offsets
+    return time.perf_counter() - t
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=3000)
@@ -97,10 +106,13 @@ def main() -> None:
         pass
     log = read_av2_log(LOG)
     parse_s = []
+    parse_cpu = []
     for _ in range(args.repeat):
         t = time.perf_counter()
+        tc = time.process_time()
         hd = read_av2_map(log.map_path, log.crs)
         parse_s.append(time.perf_counter() - t)
+        parse_cpu.append(time.process_time() - tc)
     hd = hd.for_log(log.log_id)
     if args.tile_map > 1:
         hd = _tiled(hd, args.tile_map)
@@ -161,6 +173,8 @@ def main() -> None:
                 "gt_elements_per_frame": round(n_ours / args.frames, 2),
                 "av2_archive_parse_ms_best": round(min(parse_s) * 1e3, 1),
                 "av2_archive_parse_ms_median": round(float(np.median(parse_s)) * 1e3, 1),
+                "av2_archive_parse_cpu_ms_best": round(min(parse_cpu) * 1e3, 1),
+                "road_centrelines_ms": round(_time_roads(log) * 1e3, 1),
                 "targets": {"frames_per_s": 2000, "parse_ms": 100},
             },
             indent=2,

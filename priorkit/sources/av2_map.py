@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -159,7 +160,7 @@ def parse_av2_map(data: Any, path: Path, crs: LogCRS) -> HdMap:
         centrelines.append(0.5 * (_resample(lane["left"], n) + _resample(lane["right"], n)))
         two_way.append(False)
         ids.append(lid)
-    roads = _road_centrelines(lanes)
+    roads = Av2RoadCentrelines(lanes)
     return HdMap.from_layers(
         dataset="av2",
         name=path.stem,
@@ -176,6 +177,16 @@ def parse_av2_map(data: Any, path: Path, crs: LogCRS) -> HdMap:
         attribution=(AV2_ATTRIBUTION,),
         stats={"lane_segments": len(lanes), "painted_boundary_pieces": n_painted, "drivable_areas": len(polys)},
     )
+
+
+@dataclass(frozen=True, eq=False)
+class Av2RoadCentrelines:
+    """The road centrelines of an archive's lane segments, built on demand (only ``align`` needs them)."""
+
+    lanes: dict
+
+    def build(self) -> list[np.ndarray]:
+        return _road_centrelines(self.lanes)
 
 
 def _painted_dividers(lanes: dict[int, dict[str, Any]]) -> tuple[list[np.ndarray], int]:

@@ -8,8 +8,8 @@ polyline sets (coordinates + offsets, the GeoArrow layout) in the log's CRS:
   segment table and an STRtree over chunks of consecutive segments, built once;
 - ``lane_centrelines`` with ``lane_two_way`` (can the lane be driven both ways?) for the ``lanes`` frame
   source;
-- ``road_centrelines`` (the line between opposing directions of traffic, or the middle of a one-way road)
-  for ``priorkit align``;
+- ``road_coords`` / ``road_offsets``: road centrelines (the line between opposing directions of traffic,
+  or the middle of a one-way road) for ``priorkit align``, built on first use;
 - ``coverage``: where the map is valid (its drivable area, grown by :data:`COVERAGE_MARGIN_M`); a frame
   whose ego lies outside has no HD prior and no ground truth.
 
@@ -24,7 +24,7 @@ import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import shapely
@@ -33,9 +33,14 @@ from priorkit.geometry.polylines import ClippedPieces, clip_segments_to_box, seg
 from priorkit.geometry.projection import LogCRS
 from priorkit.schemas import ELEMENT_CLASS_NAMES, ElementClass
 
+if TYPE_CHECKING:
+    from priorkit.config import HdConfig
+    from priorkit.sources.logs import LogFrames
+
 __all__ = [
     "HdMap",
     "IndexedPolylines",
+    "StaticLines",
     "load_hd_map",
     "polylines_from_list",
     "rings_of",
@@ -264,6 +269,16 @@ class IndexedPolylines:
         return ClippedPieces(coords, offsets, np.asarray(out_parent, dtype=np.int64))
 
 
+@dataclass(frozen=True)
+class StaticLines:
+    """A road-centreline source whose lines are already known."""
+
+    lines: tuple
+
+    def build(self) -> list[np.ndarray]:
+        return list(self.lines)
+
+
 @dataclass(frozen=True, eq=False)
 class HdMap:
     """One dataset map in a log's metric CRS (Argoverse 2 log map archive or nuScenes map expansion).
@@ -275,7 +290,8 @@ class HdMap:
     - ``lane_coords`` / ``lane_offsets``: lane centrelines in the direction of travel; ``lane_two_way``
       [L] bool: the lane may also be driven the other way; ``lane_ids`` [L] object: the dataset's ids;
     - ``road_coords`` / ``road_offsets``: road centrelines (between opposing traffic, or the middle of a
-      one-way road), for ``align``.
+      one-way road), for ``align``; computed on first use from ``road_source`` (an object with a
+      ``build() -> list[[n, 2] arrays]`` method, picklable), since only ``align`` needs them.
 
     ``coverage``: a (prepared) shapely geometry in the log CRS where the map is valid. ``dataset``: "av2" or
     "nuscenes"; ``name``: the map's name (the archive's log id or the nuScenes location); ``log_id``: the
@@ -291,8 +307,7 @@ class HdMap:
     lane_offsets: np.ndarray
     lane_two_way: np.ndarray
     lane_ids: np.ndarray
-    road_coords: np.ndarray
-    road_offsets: np.ndarray
+    road_source: Any
     coverage: Any
     attribution: tuple[str, ...]
     log_id: str = ""
@@ -312,7 +327,7 @@ class HdMap:
         lanes: list[np.ndarray],
         lane_two_way: list[bool],
         lane_ids: list[Any],
-        roads: list[np.ndarray],
+        roads: Any,
         drivable: Any,
         attribution: tuple[str, ...],
         log_id: str = "",
@@ -342,14 +357,13 @@ class HdMap:
         elements = IndexedPolylines.build(coords, offsets, np.asarray(classes, np.int8), np.asarray(closed, bool))
         lanes_keep = [i for i, a in enumerate(lanes) if len(a) >= 2]
         lane_coords, lane_offsets = polylines_from_list([lanes[i] for i in lanes_keep])
-        road_coords, road_offsets = polylines_from_list([a for a in roads if len(a) >= 2])
+        road_source = roads if hasattr(roads, "build") else StaticLines(tuple(roads))
         coverage = shapely.buffer(drivable, COVERAGE_MARGIN_M) if drivable is not None else shapely.Polygon()
         shapely.prepare(coverage)
         counts = np.bincount(np.asarray(classes, np.int64), minlength=len(ELEMENT_CLASS_NAMES))
         all_stats = {
             "elements": {n: int(k) for n, k in zip(ELEMENT_CLASS_NAMES, counts)},
             "lanes": len(lanes_keep),
-            "road_centrelines": int(road_offsets.shape[0] - 1),
         }
         all_stats.update(stats or {})
         return cls(
@@ -362,13 +376,26 @@ class HdMap:
             lane_offsets=lane_offsets,
             lane_two_way=np.asarray([bool(lane_two_way[i]) for i in lanes_keep], dtype=bool),
             lane_ids=np.asarray([lane_ids[i] for i in lanes_keep], dtype=object),
-            road_coords=road_coords,
-            road_offsets=road_offsets,
+            road_source=road_source,
             coverage=coverage,
             attribution=tuple(attribution),
             log_id=log_id,
             stats=all_stats,
         )
+
+    @functools.cached_property
+    def _roads(self) -> tuple[np.ndarray, np.ndarray]:
+        return polylines_from_list([np.asarray(a, dtype=np.float64) for a in self.road_source.build() if len(a) >= 2])
+
+    @property
+    def road_coords(self) -> np.ndarray:
+        """Road-centreline vertices [R, 2] float64, log-CRS metres (built on first use)."""
+        return self._roads[0]
+
+    @property
+    def road_offsets(self) -> np.ndarray:
+        """Road-centreline offsets [n + 1] int64 into :attr:`road_coords`."""
+        return self._roads[1]
 
     def for_log(self, log_id: str) -> "HdMap":
         """The same map, recorded as loaded for another log (a nuScenes location serves many scenes)."""
@@ -416,7 +443,7 @@ def _av2_map_cached(path_str: str, mtime_ns: int, crs: LogCRS) -> HdMap:
     return read_av2_map(Path(path_str), crs)
 
 
-def load_hd_map(frames: Any, hd_cfg: Any = None) -> HdMap | None:
+def load_hd_map(frames: "LogFrames", hd_cfg: "HdConfig | None" = None) -> HdMap | None:
     """The HD map of a log's frames, or None when its dataset has none.
 
     Argoverse 2: the log's ``map/log_map_archive_*.json`` (``frames.map_path``). nuScenes: frames whose
