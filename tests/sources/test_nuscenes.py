@@ -177,3 +177,17 @@ def test_malformed_map_names_file_and_element(tmp_path, scenes):
         read_nuscenes_map(p, "boston-seaport", crs)
     with pytest.raises(MapError, match="not found"):
         load_hd_map(scenes[0], HdConfig(dataroot=tmp_path / "nowhere"))
+
+
+def test_lane_frames_on_the_nuscenes_map(scenes):
+    from priorkit.sources.lanes import sample_lane_frames
+
+    hd = load_hd_map(scenes[0])
+    frames, split = sample_lane_frames(hd, 2.0, split_tile_m=50.0)
+    assert split.report()["total"] == 4 * 100  # 4 lanes x 200 m / 2 m
+    assert frames.crs.name == "nuscenes:boston-seaport" and frames.frame_source == "lanes"
+    east = np.isclose(frames.yaw_rad, 0.0)
+    west = np.isclose(np.abs(frames.yaw_rad), math.pi)
+    assert (east | west).all()
+    assert (frames.y_m[east] < mk.Y0).all() and (frames.y_m[west] > mk.Y0).all()  # right-hand traffic
+    assert load_hd_map(frames).elements is hd.elements
