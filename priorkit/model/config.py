@@ -135,8 +135,6 @@ class UMPEConfig:
         film_dim: D, width of the learned raster source embedding.
         raster_output_stride: 32 (plain ResNet-18, the paper), 16 or 8 (last stages dilated instead of
             strided: same parameters, finer raster features, more compute).
-        pretrained_backbone: None; reserved (no torchvision, no download: weights are loaded by the
-            caller with ``load_state_dict``).
     """
 
     channels: int = 256
@@ -163,7 +161,6 @@ class UMPEConfig:
     raster_align_hidden: int | None = None
     film_dim: int = 64
     raster_output_stride: int = 32
-    pretrained_backbone: None = None
 
     def __post_init__(self) -> None:
         if self.channels < 1 or self.heads < 1 or self.channels % self.heads:
