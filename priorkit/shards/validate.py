@@ -124,7 +124,7 @@ def _decode(path: Path, fmt: str) -> tuple[pa.Table, dict[str, Any]]:
     if fmt == "parquet":
         import pyarrow.parquet as pq
 
-        pf = pq.ParquetFile(path)
+        pf = pq.ParquetFile(path, page_checksum_verification=True)  # where the writer wrote page CRCs
         md = read_metadata(pf.schema_arrow, str(path))
         return pf.read(), md
     from priorkit.shards.mcap import read_mcap_shard

@@ -390,7 +390,7 @@ class PriorDataset(Dataset):
 
         pf = local.files.get(shard.path)
         if pf is None:
-            pf = pq.ParquetFile(shard.path, memory_map=True)
+            pf = pq.ParquetFile(shard.path, page_checksum_verification=True)
             local.files[shard.path] = pf
             while len(local.files) > 16:
                 local.files.popitem(last=False)
