@@ -444,8 +444,12 @@ def all_subsets() -> list[tuple[bool, bool, bool, bool]]:
 
 
 @torch.no_grad()
-def evaluate_subsets(model: PriorOnlyMapper, batches: Iterable[Batch], train_cfg: TrainConfig,
-                     subsets: Sequence[Sequence[bool]] | None = None) -> list[tuple[tuple[bool, ...], dict[str, float]]]:
+def evaluate_subsets(
+    model: PriorOnlyMapper,
+    batches: Iterable[Batch],
+    train_cfg: TrainConfig,
+    subsets: Sequence[Sequence[bool]] | None = None,
+) -> list[tuple[tuple[bool, ...], dict[str, float]]]:
     """Per-class IoU of the one trained model with each subset of priors present (no retraining)."""
     model.eval()
     subsets = [tuple(s) for s in (subsets or all_subsets())]

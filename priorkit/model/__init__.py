@@ -7,7 +7,7 @@ See docs/model.md.
 
 from __future__ import annotations
 
-from .bev_layout import HostBevLayout, maptr_nuscenes_layout
+from .bev_layout import HostBevLayout, identity_layout, maptr_nuscenes_layout
 from .config import MAP_CLASSES, PRIOR_ORDER, PRIORKIT_CANVAS, SD_CLASSES, BevGrid, UMPEConfig
 from .fusion import alpha_schedule
 from .umpe import PAPER_PARAMS_M, UMPE, UMPEOutput
@@ -24,5 +24,6 @@ __all__ = [
     "UMPEConfig",
     "UMPEOutput",
     "alpha_schedule",
+    "identity_layout",
     "maptr_nuscenes_layout",
 ]
