@@ -89,6 +89,8 @@ def extract(
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo every shard (default: skip finished ones)."),
     format: Optional[list[str]] = typer.Option(None, "--format", "-f", help="parquet, mcap or parquet,mcap (overrides [output] format)."),
     workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (0 = one per core)."),
+    executor: str = typer.Option("local", "--executor", help="local (this machine) or ray (a Ray cluster; extra `ray`)."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join (default: local or $RAY_ADDRESS)."),
     offline: bool = typer.Option(True, "--offline/--online", help="Read fetched data from the cache only (always true: extract never uses the network; run `priorkit fetch` first)."),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
@@ -118,7 +120,10 @@ def extract(
             completed = bar.tasks[0].completed
             bar.update(task, rate=f"{completed / elapsed:,.0f} frames/s")
 
-        report = run_extract(cfg, out_dir, overwrite=overwrite, workers=n_workers, progress=on_progress)
+        report = run_extract(
+            cfg, out_dir, overwrite=overwrite, workers=n_workers, executor=executor, ray_address=ray_address,
+            progress=on_progress,
+        )
     elapsed = time.perf_counter() - start
     if not quiet:
         out.print(

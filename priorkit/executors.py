@@ -1,17 +1,21 @@
-"""Where shard tasks run: in this process, or in a pool of forked worker processes.
+"""Where shard tasks run: in this process, a pool of forked worker processes, or a Ray cluster.
 
-Workers are forked after the per-log sources are built, so each inherits the parsed, projected and
-indexed map (copy-on-write) instead of parsing it again. Results come back as they finish; which shard a
-frame lands in never depends on the number of workers.
+Local workers are forked after the per-log sources are built, so each inherits the parsed, projected and
+indexed map (copy-on-write) instead of parsing it again. On Ray (extra ``ray``), the shard tasks of a
+whole run form one Ray Data dataset mapped by a pool of stateful workers, each building a log's sources
+once. Results come back as they finish; which shard a frame lands in never depends on the number or kind
+of workers.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
-from typing import Callable, Iterator, Sequence, TypeVar
+from typing import Any, Callable, Iterator, Sequence, TypeVar
 
-__all__ = ["run_tasks", "default_workers"]
+from priorkit.errors import ConfigError
+
+__all__ = ["run_tasks", "run_on_ray", "default_workers"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -40,3 +44,33 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], workers: int = 1) -> Ite
     ctx = multiprocessing.get_context("fork")
     with ctx.Pool(processes=min(workers, len(tasks))) as pool:
         yield from pool.imap_unordered(fn, tasks, chunksize=1)
+
+
+def run_on_ray(
+    rows: list[dict[str, Any]],
+    worker_cls: type,
+    constructor_args: tuple[Any, ...],
+    workers: int,
+    address: str | None = None,
+) -> Iterator[dict[str, Any]]:
+    """Map ``worker_cls(*constructor_args)`` over ``rows`` with Ray Data; yields the output rows.
+
+    ``workers``: concurrent worker actors (each builds a log's sources once and keeps them). Joins the
+    cluster at ``address`` (or ``RAY_ADDRESS``), else starts a local one.
+
+    Raises:
+        ConfigError: Ray is not installed (``pip install 'priorkit[ray]'``).
+    """
+    try:
+        import ray
+        import ray.data
+    except ImportError:
+        raise ConfigError("the ray executor needs Ray: pip install 'priorkit[ray]'") from None
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    context = ray.data.DataContext.get_current()
+    context.enable_progress_bars = False
+    context.print_on_execution_start = False
+    dataset = ray.data.from_items(rows, override_num_blocks=max(1, min(len(rows), 4 * max(1, workers))))
+    mapped = dataset.map(worker_cls, fn_constructor_args=constructor_args, concurrency=max(1, workers), num_cpus=1)
+    yield from mapped.iter_rows()

@@ -8,6 +8,8 @@ is written under a temporary name and renamed, and the manifest is saved after e
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import math
 from dataclasses import dataclass, field
@@ -106,13 +108,19 @@ def read_log_frames(config: RunConfig, path: Path) -> list[LogFrames]:
 
 def iter_log_frames(config: RunConfig) -> Iterator[LogFrames | PriorkitError]:
     """Every configured log's frames; an entry that cannot be read yields its error instead (never raises)."""
+    for _, item in _iter_entries(config):
+        yield item
+
+
+def _iter_entries(config: RunConfig) -> Iterator[tuple[Path, LogFrames | PriorkitError]]:
     for path in log_paths(config):
         try:
             logs = read_log_frames(config, path)
         except PriorkitError as exc:
-            yield exc
+            yield path, exc
             continue
-        yield from logs
+        for frames in logs:
+            yield path, frames
 
 
 def log_bbox_lonlat(frames: LogFrames, window: EgoWindow) -> tuple[float, float, float, float]:
@@ -276,8 +284,13 @@ class LogExtractor:
 
     def shard_tasks(self) -> list[tuple[int, np.ndarray]]:
         """(shard_index, frame positions) for every shard of this log."""
-        shard = self.frames.frame_index // self.config.output.frames_per_shard
-        return [(int(s), np.flatnonzero(shard == s)) for s in np.unique(shard)]
+        return shard_tasks(self.frames, self.config.output.frames_per_shard)
+
+
+def shard_tasks(frames: LogFrames, frames_per_shard: int) -> list[tuple[int, np.ndarray]]:
+    """(shard_index, frame positions) for every shard of a log: a pure function of the frame indices."""
+    shard = frames.frame_index // frames_per_shard
+    return [(int(s), np.flatnonzero(shard == s)) for s in np.unique(shard)]
 
 
 # ------------------------------------------------------------------------------------------------ extract
@@ -405,6 +418,8 @@ def extract(
     *,
     overwrite: bool = False,
     workers: int = 1,
+    executor: str = "local",
+    ray_address: str | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> ExtractReport:
     """Write every configured log's shards and the manifest into ``out_dir``.
@@ -414,31 +429,32 @@ def extract(
     listed; ``overwrite`` redoes everything.
 
     Args:
+        workers: processes (local) or concurrent Ray workers.
+        executor: ``"local"`` (this machine: in-process or a pool of forked workers, one log at a time) or
+            ``"ray"`` (every shard of every log as one Ray Data job; needs the ``ray`` extra, and ``out_dir``
+            on storage every node can write).
+        ray_address: the Ray cluster to join (None: a local one, or the one ``RAY_ADDRESS`` names).
         progress: called as ``progress(frames_done_now, frames_total_known)`` after each shard.
     """
-    global _WORKER, _WORKER_OUT
     out_dir = Path(out_dir)
+    if executor not in ("local", "ray"):
+        raise ConfigError(f"executor must be \"local\" or \"ray\", got {executor!r}")
     if config.sd is not None and config.sd.osm is not None:
         read_osm_roads(config.sd.osm)  # a missing or broken extract fails the run once, up front
     manifest = _prepare_out_dir(out_dir, config, overwrite)
     report = ExtractReport(out_dir=out_dir)
-    total = 0
-    for item in iter_log_frames(config):
+    state = _RunState(manifest, report, out_dir, progress)
+    ray_tasks: list[dict[str, Any]] = []
+    for entry, item in _iter_entries(config):
         if isinstance(item, PriorkitError):
-            failure = {"what": "log", "error": str(item)}
             log.error("%s", item)
-            report.failures.append(failure)
+            report.failures.append({"what": "log", "error": str(item)})
             continue
         frames = item
         if len(frames) == 0:
-            failure = {"what": f"log {frames.log_id}", "error": f"{frames.source_path}: no frames at the configured rate"}
-            report.failures.append(failure)
-            continue
-        try:
-            extractor = LogExtractor.for_log(config, frames)
-        except PriorkitError as exc:
-            log.error("log %s: %s", frames.log_id, exc)
-            report.failures.append({"what": f"log {frames.log_id}", "error": str(exc)})
+            report.failures.append(
+                {"what": f"log {frames.log_id}", "error": f"{frames.source_path}: no frames at the configured rate"}
+            )
             continue
         manifest.logs[frames.log_id] = {
             "source": str(frames.source_path.name),
@@ -447,32 +463,110 @@ def extract(
             "split": sorted({s for s in frames.split.tolist() if s is not None}),
         }
         tasks = []
-        for shard_index, positions in extractor.shard_tasks():
+        for shard_index, positions in shard_tasks(frames, config.output.frames_per_shard):
             if _done(manifest, out_dir, frames.log_id, shard_index, config.output.format):
                 report.skipped.append(shard_stem(frames.log_id, shard_index))
             else:
                 tasks.append((shard_index, positions))
-        total += sum(len(p) for _, p in tasks)
+        state.total += sum(len(p) for _, p in tasks)
+        if not tasks:
+            continue
+        if executor == "ray":
+            ray_tasks += [
+                {"entry": str(entry), "log_id": frames.log_id, "shard_index": i, "positions": p.tolist()} for i, p in tasks
+            ]
+            continue
+        try:
+            extractor = LogExtractor.for_log(config, frames)
+        except PriorkitError as exc:
+            log.error("log %s: %s", frames.log_id, exc)
+            report.failures.append({"what": f"log {frames.log_id}", "error": str(exc)})
+            continue
+        global _WORKER, _WORKER_OUT
         _WORKER, _WORKER_OUT = extractor, out_dir
         try:
             for result in run_tasks(_worker_task, tasks, workers):
-                if result.error is not None:
-                    log.error("shard %s: %s", shard_stem(result.log_id, result.shard_index), result.error)
-                    report.failures.append({"what": f"shard {shard_stem(result.log_id, result.shard_index)}", "error": result.error})
-                else:
-                    for entry in result.entries:
-                        manifest.add(entry)
-                        report.written.append(entry)
-                    report.frames_written += result.frames
-                manifest.failures = report.failures
-                manifest.save(out_dir)
-                if progress is not None:
-                    progress(result.frames, total)
+                state.record(result)
         finally:
             _WORKER, _WORKER_OUT = None, None
+    if ray_tasks:
+        from priorkit.executors import run_on_ray
+
+        for row in run_on_ray(ray_tasks, _RayShardWriter, (config, str(out_dir)), workers, ray_address):
+            state.record(_result_from_row(row))
     manifest.failures = report.failures
     manifest.save(out_dir)
     return report
+
+
+@dataclass
+class _RunState:
+    """The driver's side of a run: records each finished shard and saves the manifest at once."""
+
+    manifest: Manifest
+    report: ExtractReport
+    out_dir: Path
+    progress: Callable[[int, int], None] | None
+    total: int = 0
+
+    def record(self, result: ShardResult) -> None:
+        name = shard_stem(result.log_id, result.shard_index)
+        if result.error is not None:
+            log.error("shard %s: %s", name, result.error)
+            self.report.failures.append({"what": f"shard {name}", "error": result.error})
+        else:
+            for entry in result.entries:
+                self.manifest.add(entry)
+                self.report.written.append(entry)
+            self.report.frames_written += result.frames
+        self.manifest.failures = self.report.failures
+        self.manifest.save(self.out_dir)
+        if self.progress is not None:
+            self.progress(result.frames, self.total)
+
+
+class _RayShardWriter:
+    """A Ray Data worker: builds a log's sources once (per worker), then writes that log's shards."""
+
+    def __init__(self, config: RunConfig, out_dir: str) -> None:
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.extractor: LogExtractor | None = None
+
+    def _extractor(self, entry: str, log_id: str) -> LogExtractor:
+        if self.extractor is None or self.extractor.frames.log_id != log_id:
+            frames = next(f for f in read_log_frames(self.config, Path(entry)) if f.log_id == log_id)
+            self.extractor = LogExtractor.for_log(self.config, frames)
+        return self.extractor
+
+    def __call__(self, row: dict[str, Any]) -> dict[str, Any]:
+        try:
+            extractor = self._extractor(row["entry"], row["log_id"])
+            result = _write_shard(extractor, self.out_dir, int(row["shard_index"]), np.asarray(row["positions"], np.int64))
+        except Exception as exc:  # reported by the driver, never lost
+            result = ShardResult(row["log_id"], int(row["shard_index"]), error=f"{type(exc).__name__}: {exc}")
+        return {"result": json.dumps(_result_to_json(result))}
+
+
+def _result_to_json(result: ShardResult) -> dict[str, Any]:
+    return {
+        "log_id": result.log_id,
+        "shard_index": result.shard_index,
+        "entries": [dataclasses.asdict(e) for e in result.entries],
+        "error": result.error,
+        "frames": result.frames,
+    }
+
+
+def _result_from_row(row: dict[str, Any]) -> ShardResult:
+    data = json.loads(row["result"])
+    return ShardResult(
+        log_id=data["log_id"],
+        shard_index=data["shard_index"],
+        entries=tuple(ShardEntry(**e) for e in data["entries"]),
+        error=data["error"],
+        frames=data["frames"],
+    )
 
 
 # ------------------------------------------------------------------------------------------------ plan
