@@ -145,6 +145,17 @@ def test_foxglove_recording_structure(tmp_path: Path, shardgen) -> None:
                 seen_frames += 1
                 assert json.loads(message.data)["row"] == message.sequence
         assert seen_frames == 70
+    # the schemas are self-describing: a generic protobuf decoder (as Foxglove's) decodes every message
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(tmp_path / "s.mcap", "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        decoded = [
+            (c.topic, type(d).__name__)
+            for _s, c, _m, d in reader.iter_decoded_messages(topics=[t for t in TOPICS if t != FRAME_TOPIC])
+        ]
+    assert {t for t, _ in decoded} == set(TOPICS) - {FRAME_TOPIC}
+    assert all(name == TOPICS[t].split(".")[1] for t, name in decoded)
 
 
 def test_corrupt_or_truncated_mcap_names_the_file(tmp_path: Path, shardgen) -> None:
