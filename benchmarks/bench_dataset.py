@@ -10,7 +10,8 @@ best of ``--rounds`` rounds (the median beside it): a shared machine's load only
   the demo's Parquet shards, in order, batch 8, one row group cached (so every epoch reads and decodes
   every row group again); the per-process state (open files, decoded row groups, sha256 checks) is
   dropped before every round. The
-  same over the demo converted to MCAP is reported beside it.
+  same over the demo converted to MCAP is reported beside it, and over 256 synthetic frames with every
+  prior and the ground truth present (the demo has SD only, about 2 polylines a frame).
 - read, baseline "naive-pylist": the shard table read once, then per sample ``table.slice(i, 1).to_pylist()``,
   tensors built from Python lists, PNG/JPEG decoded with PIL, the ground truth resampled element by
   element with ``np.interp``, and a collate that pads with per-sample ``torch`` copies.
@@ -207,11 +208,16 @@ def _mcap_dir(src: Path, dst: Path) -> Path:
     return dst
 
 
-def _synthetic_tables(n: int) -> list[tuple[Any, dict]]:
+def _shardgen() -> Any:
     spec = importlib.util.spec_from_file_location("shardgen", REPO / "tests" / "shards" / "conftest.py")
     assert spec is not None and spec.loader is not None
     gen = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gen)
+    return gen
+
+
+def _synthetic_tables(n: int) -> list[tuple[Any, dict]]:
+    gen = _shardgen()
     md = gen.metadata_for("synthetic-log")
     return [(records_to_table(gen.make_records(n, seed=1, all_present=True), arrow_schema(gen.P, md)), md)]
 
@@ -237,6 +243,14 @@ def main() -> None:
         read_pk, read_pk_med, read_pk_cpu = _timed(_priorkit_epoch(ds, args.epochs), args.rounds)
         read_mc, read_mc_med, read_mc_cpu = _timed(_priorkit_epoch(ds_mcap, args.epochs), args.rounds)
         read_nv, read_nv_med, read_nv_cpu = _timed(_naive_epoch(paths, 1), max(2, args.rounds // 2))
+        gen = _shardgen()
+        heavy_dir = tmp / "heavy"
+        gen.write_shard_dir(heavy_dir, {"synthetic-log": gen.make_records(256, seed=1, all_present=True)},
+                            frames_per_shard=1000)
+        ds_heavy = PriorDataset(heavy_dir, **kw)
+        heavy_paths = sorted(heavy_dir.glob("*.parquet"))
+        read_hv, _, read_hv_cpu = _timed(_priorkit_epoch(ds_heavy, 1), args.rounds)
+        read_hv_nv, _, read_hv_nv_cpu = _timed(_naive_epoch(heavy_paths, 1), max(2, args.rounds // 2))
         tables = [read_parquet_shard(p) for p in paths]
         wdir = tmp / "w"
         wdir.mkdir()
@@ -256,6 +270,10 @@ def main() -> None:
             "naive_pylist": round(read_nv), "naive_pylist_median": round(read_nv_med),
             "naive_pylist_by_cpu_time": round(read_nv_cpu),
             "ratio_parquet_vs_naive": round(read_pk / read_nv, 1),
+            "priorkit_all_present_256": round(read_hv), "priorkit_all_present_256_by_cpu_time": round(read_hv_cpu),
+            "naive_pylist_all_present_256": round(read_hv_nv),
+            "naive_pylist_all_present_256_by_cpu_time": round(read_hv_nv_cpu),
+            "ratio_all_present_vs_naive": round(read_hv / read_hv_nv, 1),
             "target": 2000, "meets_target": read_pk >= 2000,
         },
         "mcap_write_frames_per_s": {
