@@ -81,3 +81,18 @@ def test_console_script_exit_codes(tmp_path):
     )
     assert bad.returncode == 1
     assert "missing-log does not exist" in bad.stderr.replace("\n", "")
+
+
+def test_mcap_only_output_inspects_renders_and_validates(tmp_path):
+    out = tmp_path / "mcap"
+    result = runner.invoke(app, ["extract", str(DEMO), "--out", str(out), "--format", "mcap"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.suffix for p in out.iterdir() if p.name != "manifest.json") == [".mcap", ".mcap"]
+    s = json.loads(runner.invoke(app, ["inspect", str(out), "--json"]).stdout)
+    assert s["frames"] == 160 and s["formats"] == ["mcap"] and s["presence"]["sd"] == {"present": 160}
+    assert runner.invoke(app, ["render", str(out), "--frame", "5", "--out", str(tmp_path / "f.png")]).exit_code == 0
+    valid = runner.invoke(app, ["validate", str(out)])
+    assert valid.exit_code == 0 and valid.stdout.strip().endswith("ok")
+    (out / "stray.parquet").write_bytes(b"not a shard")
+    invalid = runner.invoke(app, ["validate", str(out)])
+    assert invalid.exit_code == 1 and "stray.parquet" in invalid.output

@@ -21,7 +21,8 @@ ROW_GROUP_FRAMES = 64
 def write_parquet_shard(table: pa.Table, path: Path, row_group_frames: int = ROW_GROUP_FRAMES) -> None:
     """Write a shard atomically (temporary name, then rename), zstd-compressed.
 
-    Image columns are stored without dictionary encoding (they are already compressed).
+    Only the small string columns are dictionary-encoded (images are already compressed); every page
+    carries a CRC, so a reader that decodes a damaged shard says so.
     """
     tmp = temporary_path(path)
     try:
@@ -32,6 +33,7 @@ def write_parquet_shard(table: pa.Table, path: Path, row_group_frames: int = ROW
             compression="zstd",
             use_dictionary=["log_id", "frame_source", "split"],
             write_statistics=["log_id", "frame_index", "timestamp_ns"],
+            write_page_checksum=True,
         )
         commit_temporary(tmp, path)
     finally:

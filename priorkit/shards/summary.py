@@ -1,4 +1,7 @@
-"""Summaries of an output folder (``priorkit inspect``) and lookup of one frame (``priorkit render``)."""
+"""Summaries of an output folder (``priorkit inspect``) and lookup of one frame (``priorkit render``).
+
+Both read the Parquet file of each shard, or its MCAP twin where a run wrote MCAP only.
+"""
 
 from __future__ import annotations
 
@@ -9,22 +12,35 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from priorkit.errors import ShardError
 from priorkit.shards.manifest import load_manifest
 from priorkit.shards.parquet import read_parquet_shard
-from priorkit.shards.schema import PRESENCE_FIELDS, FrameRecord, read_metadata, table_to_records
+from priorkit.shards.schema import PRESENCE_FIELDS, FrameRecord, table_to_records
 
 __all__ = ["summarize", "find_frame"]
 
 _SUMMARY_COLUMNS = ["log_id", "frame_source", "split", "sd_class", "hd_class", "gt_class", "present", "absent_reason"]
 
 
-def _parquet_shards(out_dir: Path) -> list[Path]:
+def _shards(out_dir: Path) -> list[Path]:
+    """One file per shard: the Parquet one, or the MCAP one where the run wrote MCAP only."""
     manifest = load_manifest(out_dir)
-    names = sorted(n for n, e in manifest.shards.items() if e.format == "parquet")
-    return [out_dir / n for n in names]
+    stems: dict[str, str] = {}
+    for name, entry in sorted(manifest.shards.items()):
+        stem = name.rsplit(".", 1)[0]
+        if entry.format == "parquet" or stem not in stems:
+            stems[stem] = name
+    return [out_dir / stems[s] for s in sorted(stems)]
+
+
+def _read_shard(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
+    if path.suffix == ".mcap":
+        from priorkit.shards.mcap import read_mcap_shard
+
+        table, md = read_mcap_shard(path)
+        return (table.select(columns) if columns else table), md
+    return read_parquet_shard(path, columns=columns)
 
 
 def _class_counts(column: pa.ChunkedArray) -> dict[int, int]:
@@ -39,7 +55,7 @@ def summarize(out_dir: str | Path) -> dict[str, Any]:
     """
     out_dir = Path(out_dir)
     manifest = load_manifest(out_dir)
-    shards = _parquet_shards(out_dir)
+    shards = _shards(out_dir)
     presence: dict[str, Counter[str]] = {p: Counter() for p in PRESENCE_FIELDS}
     sd_classes: Counter[int] = Counter()
     element_classes: dict[str, Counter[int]] = {"hd": Counter(), "gt": Counter()}
@@ -50,7 +66,7 @@ def summarize(out_dir: str | Path) -> dict[str, Any]:
     crs: dict[str, Any] = {}
     zero_sd = 0
     for path in shards:
-        table, md = read_parquet_shard(path, columns=_SUMMARY_COLUMNS)
+        table, md = _read_shard(path, columns=_SUMMARY_COLUMNS)
         metadata = metadata or md
         crs[md["log_id"]] = md["crs"]
         logs.update(table.column("log_id").to_pylist())
@@ -115,17 +131,13 @@ def find_frame(out_dir: str | Path, frame_index: int, log_id: str | None = None)
                 + (" ..." if len(log_ids) > 10 else "")
             )
         log_id = log_ids[0] if log_ids else None
-    for name, entry in sorted(manifest.shards.items()):
-        if entry.format != "parquet" or entry.log_id != log_id:
+    for path in _shards(out_dir):
+        entry = manifest.shards[path.name]
+        if entry.log_id != log_id or not entry.first_frame_index <= frame_index <= entry.last_frame_index:
             continue
-        if entry.first_frame_index <= frame_index <= entry.last_frame_index:
-            path = out_dir / name
-            pf = pq.ParquetFile(path)
-            md = read_metadata(pf.schema_arrow, str(path))
-            table = pf.read()
-            mask = pc.equal(table.column("frame_index"), pa.scalar(frame_index, pa.int32()))
-            rows = table.filter(mask)
-            if rows.num_rows:
-                enc = (md.get("sources", {}).get("satellite", {}) or {}).get("encoding")
-                return table_to_records(rows, enc)[0], md
+        table, md = _read_shard(path)
+        rows = table.filter(pc.equal(table.column("frame_index"), pa.scalar(frame_index, pa.int32())))
+        if rows.num_rows:
+            enc = (md.get("sources", {}).get("satellite", {}) or {}).get("encoding")
+            return table_to_records(rows, enc)[0], md
     raise ShardError(f"{out_dir}: log {log_id} has no frame {frame_index}; `priorkit inspect {out_dir}` lists the frames")
