@@ -142,6 +142,16 @@ def log_bbox_lonlat(frames: LogFrames, window: EgoWindow) -> tuple[float, float,
 # ------------------------------------------------------------------------------------------------ per log
 
 
+def _satellite_zooms(config: RunConfig, frames: LogFrames) -> list[int]:
+    """The zooms the satellite prior uses over a log (the design's rule at each frame's latitude)."""
+    from priorkit.geometry.tiles import MAX_LAT_DEG
+    from priorkit.priors.satellite import frame_corners_lonlat, frame_zoom
+
+    _, lat = frame_corners_lonlat(config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
+    cfg = config.satellite
+    return sorted({frame_zoom(config.window, cfg.tile_size_px, row) for row in lat if abs(row.mean()) < MAX_LAT_DEG - 0.01})
+
+
 def _osm_for_log(config: RunConfig, frames: LogFrames) -> tuple[OsmRoads | None, str | None]:
     """A log's OSM roads (parsed once per file and process), or None with the reason SD is absent."""
     sd = config.sd
@@ -224,6 +234,7 @@ class LogExtractor:
         satellite = None
         if config.satellite is not None:
             satellite = SatellitePrior.for_log(config.satellite, window, frames.crs, config.cache.dir)
+            sources["satellite_zooms"] = _satellite_zooms(config, frames)
         else:
             sources["satellite"] = {"kind": "absent", "reason": NOT_CONFIGURED}
         return cls(config, frames, network, sd_reason, covered, offsets, chunks, hd, gt, satellite, sources)
@@ -232,7 +243,8 @@ class LogExtractor:
         """The shard metadata for this log's shards (the satellite's zooms as used so far)."""
         sources = dict(self.sources)
         if self.satellite is not None:
-            sources["satellite"] = self.satellite.describe()
+            # The log's zooms, not those this worker happened to use: metadata must not depend on workers.
+            sources["satellite"] = {**self.satellite.describe(), "zooms": sources.pop("satellite_zooms")}
         return shard_metadata(
             window_json=self.config.window.to_json(),
             crs_json=self.frames.crs.to_json(),
