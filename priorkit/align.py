@@ -15,7 +15,10 @@ Method (robust point-to-line ICP in the log CRS):
    3 x the robust residual spread (at least :data:`GATE_MIN_M`). Stop when the update is below 1 mm and
    1e-5 rad.
 4. Uncertainty: a block bootstrap over the HD road centrelines (whole lines resampled, so the correlated
-   residuals along one road are not counted as independent), :data:`BOOTSTRAP` draws, seeded.
+   residuals along one road are not counted as independent), :data:`BOOTSTRAP` draws, seeded (with at
+   least :data:`MIN_BOOTSTRAP_LINES` lines), floored by the analytic covariance inflated by
+   :data:`CORRELATION_LENGTH_M` / :data:`SAMPLE_SPACING_M`. An axis the roads do not constrain (all of
+   them parallel and straight) is reported with an infinite sigma.
 
 The offset is the rigid motion that brings the HD map onto OSM, about the map's centre ``c``:
 ``osm ≈ R(dtheta) (hd - c) + c + (dx, dy)``. Residuals are point-to-line distances after alignment.
@@ -44,6 +47,9 @@ MAX_ANGLE_DEG = 25.0
 HUBER_M = 1.0
 MAX_ITERATIONS = 30
 BOOTSTRAP = 200
+MIN_BOOTSTRAP_LINES = 5
+#: Residuals along one road are taken as correlated over this length (analytic uncertainty floor).
+CORRELATION_LENGTH_M = 10.0
 MIN_MATCHES = 20
 #: OSM SD classes used (highway, primary, secondary, tertiary, residential, service).
 ROAD_CLASSES = (0, 1, 2, 3, 4, 5)
@@ -84,10 +90,10 @@ class AlignResult:
     map_name: str
 
     def to_json(self) -> dict[str, Any]:
-        """JSON-able dict (radians and metres; also dtheta in degrees for reading)."""
-        out = asdict(self)
+        """JSON-able dict (radians and metres; also dtheta in degrees). An unconstrained sigma is null."""
+        out = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
         out["dtheta_deg"] = math.degrees(self.dtheta_rad)
-        out["sigma_dtheta_deg"] = math.degrees(self.sigma_dtheta_rad)
+        out["sigma_dtheta_deg"] = math.degrees(self.sigma_dtheta_rad) if math.isfinite(self.sigma_dtheta_rad) else None
         out["definition"] = "osm = R(dtheta) (hd - centre) + centre + (dx, dy), log CRS metres"
         return out
 
@@ -231,7 +237,19 @@ def estimate_offset(network: RoadNetwork, hd_map: HdMap, seed: int = 0) -> Align
         if (mult > 0).sum() < 3:
             continue
         draws.append(_solve(rows, r, w * mult))
-    sig = np.std(np.asarray(draws), axis=0, ddof=1) if len(draws) > 2 else np.full(3, np.inf)
+    sig = np.std(np.asarray(draws), axis=0, ddof=1) if (len(draws) > 2 and uniq.size >= MIN_BOOTSTRAP_LINES) else np.zeros(3)
+    # Floor: the analytic covariance, inflated for residuals correlated along a road; an axis the
+    # roads do not constrain (all of them parallel: no cross-track feature along them) gets infinity.
+    ata = (rows * w[:, None]).T @ rows
+    dof = max(float(w.sum()) - 3.0, 1.0)
+    s2 = float((w * r**2).sum()) / dof
+    evals, evecs = np.linalg.eigh(ata)
+    if evals[0] <= 1e-9 * max(evals[-1], 1e-300):
+        null = np.abs(evecs[:, 0]) > 0.1
+        sig = np.where(null, np.inf, sig)
+        evals = np.maximum(evals, 1e-300)
+    cov = (evecs / evals) @ evecs.T * s2 * (CORRELATION_LENGTH_M / SAMPLE_SPACING_M)
+    sig = np.maximum(sig, np.sqrt(np.maximum(np.diag(cov), 0.0)))
     return AlignResult(
         dx_m=float(t[0]),
         dy_m=float(t[1]),

@@ -77,7 +77,7 @@ def test_real_pittsburgh_log(log):
     network = project_roads(read_osm_roads(DATA / "pittsburgh.osm.pbf"), frames.crs)
     res = estimate_offset(network, hd)
     out = res.to_json()
-    json.dumps(out)
+    json.dumps(out, allow_nan=False)
     assert res.converged
     assert res.matched > 0.8 * res.samples
     assert math.hypot(res.dx_m, res.dy_m) < 5.0 and abs(res.dtheta_rad) < math.radians(2)
@@ -92,3 +92,24 @@ def test_no_osm_road_near_the_map(log):
     network = project_roads(_roads_from(hd, far, hd.road_offsets), hd.crs)
     with pytest.raises(AlignError, match="OSM"):
         estimate_offset(network, hd)
+
+
+def test_a_single_straight_road_leaves_the_along_track_axis_unconstrained(tmp_path):
+    import importlib.util
+
+    from priorkit.sources.nuscenes import read_nuscenes_scenes
+
+    spec = importlib.util.spec_from_file_location("make_nuscenes_align", Path(__file__).resolve().parent / "data/nuscenes/make_nuscenes.py")
+    mk = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mk)
+    frames = read_nuscenes_scenes(mk.make_nuscenes(tmp_path))[0]
+    hd = load_hd_map(frames)
+    # OSM: the road divider, 1.2 m to the left of where the map has it.
+    moved = hd.road_coords + [0.0, 1.2]
+    res = estimate_offset(project_roads(_roads_from(hd, moved, hd.road_offsets), hd.crs), hd)
+    assert res.dy_m == pytest.approx(1.2, abs=1e-3)
+    assert res.dtheta_rad == pytest.approx(0.0, abs=1e-5)
+    assert math.isinf(res.sigma_dx_m) and math.isfinite(res.sigma_dy_m)
+    out = res.to_json()
+    assert out["sigma_dx_m"] is None
+    json.dumps(out, allow_nan=False)
