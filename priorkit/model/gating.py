@@ -52,5 +52,5 @@ class PresenceGate(nn.Module):
         logits = self.mlp(pooled).view(b, 2, self.channels) + torch.log(pi + self.eps)[:, :, None]
         gates = torch.softmax(logits, dim=1)  # [B,2,C]
         hard = gates * pi[:, :, None]
-        fused = hard[:, None, 0, :] * y_a + hard[:, None, 1, :] * y_b
+        fused = torch.addcmul(hard[:, None, 1, :] * y_b, hard[:, None, 0, :], y_a)
         return GateOutput(fused=fused, gates=gates)

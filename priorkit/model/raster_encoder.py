@@ -90,8 +90,8 @@ class RasterEncoder(nn.Module):
             ids = torch.cat([torch.full((n,), s, dtype=torch.long, device=bev.device)
                              for s, n in enumerate(counts)])
             feats = self.encode(images, ids)
-            ref = bev.transpose(1, 2).reshape(b, c, grid.height, grid.width)
-            params = self.align(feats, torch.cat([ref[i] for i in idx], dim=0))
+            ref = self.align.pool_map(bev.transpose(1, 2).reshape(b, c, grid.height, grid.width))
+            params = self.align.regress(self.align.pool_map(feats), torch.cat([ref[i] for i in idx], dim=0))
             warped = warp_feature_map(feats, params, grid)
             start = 0
             for s, (i, n) in enumerate(zip(idx, counts)):

@@ -159,10 +159,17 @@ class RasterSE2Head(nn.Module):
         )
         self.head = nn.Sequential(nn.Linear(hidden, hidden), nn.GELU(), _zero_init(nn.Linear(hidden, 3)))
 
+    def pool_map(self, x: Tensor) -> Tensor:
+        """Average-pool a map [B, C, H, W] by ``pool`` (skipped on grids smaller than twice the pool)."""
+        if self.pool > 1 and min(x.shape[-2:]) >= 2 * self.pool:
+            return F.avg_pool2d(x, self.pool, ceil_mode=True)
+        return x
+
+    def regress(self, prior_pooled: Tensor, reference_pooled: Tensor) -> Tensor:
+        """Pooled prior and reference [B, C, h, w] -> (dx, dy, dtheta) [B, 3] (m, m, rad)."""
+        h = self.convs(torch.cat([prior_pooled, reference_pooled], dim=1)).mean(dim=(-2, -1))
+        return bounded_se2(self.head(h), self.max_shift_m, self.max_rot_rad)
+
     def forward(self, prior: Tensor, reference: Tensor) -> Tensor:
         """prior, reference [B, C, H, W] -> (dx, dy, dtheta) [B, 3] (m, m, rad)."""
-        x = torch.cat([prior, reference], dim=1)
-        if self.pool > 1 and min(x.shape[-2:]) >= 2 * self.pool:
-            x = F.avg_pool2d(x, self.pool, ceil_mode=True)
-        h = self.convs(x).mean(dim=(-2, -1))
-        return bounded_se2(self.head(h), self.max_shift_m, self.max_rot_rad)
+        return self.regress(self.pool_map(prior), self.pool_map(reference))
