@@ -161,6 +161,7 @@ def main() -> None:
         json.dumps(
             {
                 "frames": args.frames,
+                "baseline": "naive-shapely: per frame, shapely.intersection of every map element with the rotated window",
                 "map_tiles": args.tile_map**2,
                 "map_elements": el.count,
                 "map_segments": int(el.seg_start.shape[0]),

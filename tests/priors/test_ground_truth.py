@@ -203,3 +203,23 @@ def test_map_pickles_for_worker_processes(log):
     b = GroundTruthBuilder.for_log(again, WINDOW).extract(pose)
     np.testing.assert_array_equal(a.coords, b.coords)
     np.testing.assert_array_equal(a.classes, b.classes)
+
+
+def test_random_poses_match_shapely(log, raw):
+    """Any pose in the map, any yaw: counts and lengths per class equal the shapely reference."""
+    frames, hd = log
+    rng = np.random.default_rng(11)
+    gt = GroundTruthBuilder.for_log(hd, WINDOW)
+    x0, y0, x1, y1 = 1340.0, 90.0, 1630.0, 330.0
+    checked = 0
+    while checked < 25:
+        x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
+        if not hd.contains(x, y):
+            continue
+        pose = Pose(checked, 0, float(x), float(y), float(rng.uniform(-np.pi, np.pi)), 0.0, 0.0)
+        mine = _mine(gt.extract(pose))
+        ref = _reference(raw, pose)
+        for cls, ((n, length), (n_ref, length_ref)) in enumerate(zip(mine, ref)):
+            assert n == n_ref, (ELEMENT_CLASS_NAMES[cls], pose)
+            assert length == pytest.approx(length_ref, abs=0.01), (ELEMENT_CLASS_NAMES[cls], pose)
+        checked += 1
