@@ -17,13 +17,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from priorkit.config import EgoWindow
-from priorkit.errors import ConfigError
-from priorkit.sources.hd_map import HdMap
+from pathlib import Path
+from typing import Any
+
+from priorkit.config import EgoWindow, FramesConfig, HdConfig
+from priorkit.errors import ConfigError, LogError
+from priorkit.sources.hd_map import HdMap, load_hd_map
 from priorkit.sources.logs import LogFrames
 from priorkit.splits import AreaSplit, area_split
 
-__all__ = ["lane_frames", "sample_lane_frames", "sample_lane_poses", "LANE_FRAME_PERIOD_NS"]
+__all__ = ["lane_frames", "sample_lane_frames", "sample_lane_poses", "lane_frames_for_log", "LANE_FRAME_PERIOD_NS"]
 
 #: Synthetic time step between lane frames (they have no recorded time).
 LANE_FRAME_PERIOD_NS = 100_000_000
@@ -154,3 +157,57 @@ def lane_frames(
         official_split=official_split,
     )
     return frames
+
+
+def lane_frames_for_log(
+    path: str | Path, frames_cfg: FramesConfig, window: EgoWindow = EgoWindow(), hd_cfg: HdConfig | None = None
+) -> list[tuple[LogFrames, dict[str, Any]]]:
+    """``[frames] source = "lanes"`` for one entry of ``[frames] logs``: lane frames and their split report.
+
+    An Argoverse 2 log folder gives one set (its map archive). A nuScenes dataroot (with
+    ``<nuscenes_version>/scene.json``) gives one set per location its scenes visit (that location's map
+    expansion; ``log_id`` = ``<location>-lanes``). Spacing and split come from ``frames_cfg``
+    (``lane_spacing_m``, ``split_tile_m``, ``split_val_fraction``, ``split_seed``); the buffer is the
+    window's half diagonal.
+
+    Raises:
+        LogError: the path is neither an Argoverse 2 log nor a nuScenes dataroot, or it has no HD map.
+    """
+    path = Path(path)
+    maps: list[HdMap] = []
+    if (path / frames_cfg.nuscenes_version / "scene.json").is_file():
+        from priorkit.sources.nuscenes import read_nuscenes_scenes
+
+        corrections = hd_cfg.corrections if hd_cfg is not None else {}
+        seen: set[str] = set()
+        for scene in read_nuscenes_scenes(path, frames_cfg.nuscenes_version, None, corrections):
+            if scene.crs.name in seen:
+                continue
+            seen.add(scene.crs.name)
+            hd = load_hd_map(scene, hd_cfg if hd_cfg is not None and hd_cfg.dataroot is not None else None)
+            if hd is not None:
+                maps.append(hd.for_log(f"{scene.crs.name.split(':', 1)[1]}"))
+    else:
+        from priorkit.sources.av2 import read_av2_log
+
+        log = read_av2_log(path, frames_cfg.rate_hz or 10.0, frames_cfg.city)
+        hd = load_hd_map(log, hd_cfg)
+        if hd is not None:
+            maps.append(hd)
+    if not maps:
+        raise LogError(
+            f"{path}: [frames] source = \"lanes\" needs an HD map: an Argoverse 2 log with map/log_map_archive_*.json "
+            f"or a nuScenes dataroot with {frames_cfg.nuscenes_version}/ and maps/expansion/"
+        )
+    out = []
+    for hd in maps:
+        frames, split = sample_lane_frames(
+            hd,
+            frames_cfg.lane_spacing_m,
+            window=window,
+            split_tile_m=frames_cfg.split_tile_m,
+            split_val_fraction=frames_cfg.split_val_fraction,
+            split_seed=frames_cfg.split_seed,
+        )
+        out.append((frames, split.report()))
+    return out

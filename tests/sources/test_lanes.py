@@ -91,3 +91,23 @@ def test_two_way_lanes_give_both_directions():
 def test_official_split_overrides_the_area_split(hd):
     frames, split = sample_lane_frames(hd, 4.0, official_split="val")
     assert set(frames.split) == {"val"} and split.report()["dropped"] == 0
+
+
+def test_lane_frames_for_log_from_config(hd, tmp_path):
+    import importlib.util
+
+    from priorkit.config import FramesConfig
+    from priorkit.errors import LogError
+    from priorkit.sources.lanes import lane_frames_for_log
+
+    cfg = FramesConfig(source="lanes", logs=(LOG,), lane_spacing_m=4.0, split_seed=2)
+    [(frames, report)] = lane_frames_for_log(LOG, cfg)
+    assert frames.log_id == f"{LOG.name}-lanes" and report["train"] + report["val"] == len(frames)
+    spec = importlib.util.spec_from_file_location("make_nuscenes_lanes", Path(__file__).resolve().parents[1] / "data/nuscenes/make_nuscenes.py")
+    mk = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mk)
+    root = mk.make_nuscenes(tmp_path / "ns")
+    [(ns, ns_report)] = lane_frames_for_log(root, cfg)
+    assert ns.log_id == "boston-seaport-lanes" and ns_report["total"] == 4 * 50
+    with pytest.raises(LogError):
+        lane_frames_for_log(tmp_path / "nothing", cfg)
