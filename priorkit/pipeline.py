@@ -34,7 +34,7 @@ from priorkit.priors.hd_vector import HdPrior
 from priorkit.priors.satellite import SatellitePrior
 from priorkit.sources.av2 import AV2_ATTRIBUTION, read_av2_log
 from priorkit.sources.hd_map import load_hd_map
-from priorkit.sources.lanes import lane_frames
+from priorkit.sources.lanes import lane_frames_for_log
 from priorkit.sources.logs import LogFrames, read_gps_log
 from priorkit.sources.nuscenes import read_nuscenes_scenes
 from priorkit.sources.osm import OsmRoads, RoadNetwork, project_roads, read_osm_roads
@@ -88,21 +88,10 @@ def read_log_frames(config: RunConfig, path: Path) -> list[LogFrames]:
         corrections = config.hd.corrections if config.hd is not None else {}
         return read_nuscenes_scenes(path, version=frames.nuscenes_version, rate_hz=rate, corrections=corrections)
     if frames.source == "lanes":
-        log = read_av2_log(path, rate_hz=rate, city=frames.city)
-        hd_map = load_hd_map(log, config.hd)
-        if hd_map is None:
-            raise ConfigError(f"[frames] source = \"lanes\" needs an HD map; log {path} has none")
-        return [
-            lane_frames(
-                hd_map,
-                frames.lane_spacing_m,
-                window=config.window,
-                split_tile_m=frames.split_tile_m,
-                split_val_fraction=frames.split_val_fraction,
-                split_seed=frames.split_seed,
-                log_id=f"{log.log_id}-lanes",
-            )
-        ]
+        sets = lane_frames_for_log(path, frames, config.window, config.hd)
+        for lanes, report in sets:
+            log.info("lane frames of %s: %s", lanes.log_id, report)
+        return [f for f, _ in sets]
     raise ConfigError(f"[frames] source = {frames.source!r} is not available")
 
 
