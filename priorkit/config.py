@@ -227,6 +227,18 @@ class HdConfig:
     perturb: HdPerturbation | None = None
     corrections: dict[str, tuple[float, ...]] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        from priorkit.geometry.projection import NUSCENES_ORIGINS
+
+        for location, value in self.corrections.items():
+            if location not in NUSCENES_ORIGINS:
+                raise ConfigError(
+                    f"[hd] corrections names unknown nuScenes location {location!r}; known locations: "
+                    f"{', '.join(sorted(NUSCENES_ORIGINS))}"
+                )
+            if len(value) != 3:
+                raise ConfigError(f"[hd] corrections.{location} must be [dx_m, dy_m, dtheta_rad], got {list(value)}")
+
 
 @dataclass(frozen=True)
 class SatelliteConfig:

@@ -181,3 +181,37 @@ frames_per_shard = 1000
     assert summary["frame_sources"] == {"lanes": summary["frames"]}
     assert summary["splits"] == {"train": 1126, "val": 784}
     assert summary["presence"]["hd"] == {"present": summary["frames"]}
+
+
+def test_nuscenes_dataroot_end_to_end(tmp_path):
+    """A synthetic dataroot in the documented nuScenes format: one log per scene, keyframes, HD and GT."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_nuscenes", ROOT / "tests/data/nuscenes/make_nuscenes.py")
+    mk = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mk)
+    dataroot = mk.make_nuscenes(tmp_path / "nuscenes")
+    cfg = tmp_path / "nuscenes.toml"
+    cfg.write_text(
+        f"""
+[frames]
+source = "nuscenes"
+logs = ["{dataroot}"]
+nuscenes_version = "v1.0-mini"
+[hd]
+corrections = {{ boston-seaport = [0.0, 0.0, 0.0] }}
+"""
+    )
+    result = runner.invoke(app, ["extract", str(cfg), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(runner.invoke(app, ["inspect", str(tmp_path / "out"), "--json"]).stdout)
+    assert summary["logs"] == {"scene-0061": mk.KEYFRAMES, "scene-0103": mk.KEYFRAMES}  # 2 Hz keyframes
+    assert summary["presence"]["hd"] == {"present": 2 * mk.KEYFRAMES}
+    assert set(summary["gt_elements_per_class"]) == {"divider", "ped_crossing", "boundary"}
+    assert {c["name"] for c in summary["crs"].values()} == {"nuscenes:boston-seaport"}
+    bad = tmp_path / "bad.toml"
+    bad.write_text(cfg.read_text().replace("boston-seaport = ", "boston = "))
+    # A typo in a location's name is an error that lists the known ones.
+    typo = runner.invoke(app, ["extract", str(bad), "--out", str(tmp_path / "out2")])
+    assert typo.exit_code == 1 and "unknown nuScenes location 'boston'" in typo.output
+    assert "boston-seaport, singapore-hollandvillage" in typo.output.replace("\n", "")
