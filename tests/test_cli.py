@@ -37,7 +37,7 @@ def test_extract_inspect_render_plan(tmp_path):
     assert summary.exit_code == 0
     s = json.loads(summary.output)
     assert s["frames"] == 160 and s["presence"]["sd"] == {"present": 160}
-    assert s["presence"]["hd"] == {"absent: not configured": 160}
+    assert s["presence"]["hd"] == {"present": 160} and s["presence"]["satellite"] == {"absent: not configured": 160}
     assert s["sd_polylines_per_class"].keys() == {"primary", "residential"}
     assert s["window"]["resolution_m"] == 0.3 and s["crs"][next(iter(s["crs"]))]["name"] == "av2:PIT"
     text = runner.invoke(app, ["inspect", str(out)])

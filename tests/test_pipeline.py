@@ -53,12 +53,14 @@ def test_demo_log_end_to_end(tmp_path):
     # The class mix of this stretch of downtown Pittsburgh in OSM: a primary street and residential ones.
     classes = {c for r in rows for c in r["sd_class"]}
     assert classes == {1, 4}
-    # Not configured priors are absent with that reason, their columns present and empty.
+    # HD prior and ground truth from the log's map in every frame; satellite not configured: absent with
+    # that reason, its column null.
     for r in rows:
-        for prior in ("hd", "satellite", "gt"):
-            assert r["present"][prior] is False and r["absent_reason"][prior] == "not configured"
-        assert r["hd_points"] == [] and r["gt_points"] == [] and r["satellite"] is None
-        assert r["absent_reason"]["sd"] is None
+        assert r["present"]["hd"] and r["present"]["gt"] and set(r["hd_class"]) == {2}
+        assert set(r["gt_class"]) == {0, 1, 2}
+        assert r["present"]["satellite"] is False and r["absent_reason"]["satellite"] == "not configured"
+        assert r["satellite"] is None and r["hd_offset"] is None
+        assert r["absent_reason"]["sd"] is None and r["absent_reason"]["hd"] is None
         assert len(r["sd_points"][0]) == 22
     # Metadata: schema, window, CRS, classes, sources with attribution, config hash.
     md = read_metadata(pq.ParquetFile(tmp_path / sorted(manifest.shards)[0]).schema_arrow, "shard")
