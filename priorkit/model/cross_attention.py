@@ -77,5 +77,7 @@ class DualCrossAttention(nn.Module):
         else:
             out = F.scaled_dot_product_attention(queries, k, v, attn_mask=bias)
         y = self.out_proj(out.transpose(1, 2).reshape(b, l, self.channels))
-        has_any = mask.any(1).to(y.dtype)[:, None, None]
-        return y * has_any, weights
+        has_any = mask.any(1)
+        if bool(has_any.all()):  # the common case: skip a full-size multiply by ones
+            return y, weights
+        return y * has_any.to(y.dtype)[:, None, None], weights

@@ -49,5 +49,5 @@ class ResidualFusion(nn.Module):
 
     def forward(self, y_bar: Tensor, z_bar: Tensor, raster_present: Tensor) -> Tensor:
         """y_bar, z_bar [B, L, C]; raster_present [B] bool -> X_UMPE [B, L, C]."""
-        m = raster_present.to(y_bar.dtype)[:, None, None]
-        return self.norm_y(y_bar) + self.alpha * m * self.w(self.norm_z(z_bar))
+        scale = (self.alpha * raster_present.to(y_bar.dtype))[:, None, None]  # [B, 1, 1]
+        return torch.addcmul(self.norm_y(y_bar), scale, self.w(self.norm_z(z_bar)))

@@ -95,7 +95,9 @@ class RasterEncoder(nn.Module):
             warped = warp_feature_map(feats, params, grid)
             start = 0
             for s, (i, n) in enumerate(zip(idx, counts)):
-                if n:
+                if n == b:  # present in every frame: idx is 0..B-1, no scatter needed
+                    streams[s], se2[s] = warped[start:start + n], params[start:start + n]
+                elif n:
                     streams[s] = streams[s].index_copy(0, i, warped[start:start + n])
                     se2[s] = se2[s].index_copy(0, i, params[start:start + n])
                 start += n
