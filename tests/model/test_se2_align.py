@@ -63,10 +63,16 @@ def test_translation_moves_content_along_the_design_axes(dx: float, dy: float, d
     assert float(out.max()) == pytest.approx(1.0, abs=1e-4)
 
 
+@pytest.mark.parametrize("grid_name", ["priorkit", "maptr"])
 @pytest.mark.parametrize(("x_m", "y_m", "theta"), [(20.0, 5.0, 0.1), (-12.0, -6.0, -0.08), (6.0, 10.0, 0.3)])
-def test_rotation_moves_a_point_where_the_vector_correction_puts_it(x_m: float, y_m: float, theta: float) -> None:
-    """The raster warp and the vector correction agree: content at p lands at R p + T."""
-    grid = PRIORKIT_CANVAS
+def test_rotation_moves_a_point_where_the_vector_correction_puts_it(
+    grid_name: str, x_m: float, y_m: float, theta: float
+) -> None:
+    """The raster warp and the vector correction agree: content at p lands at R p + T (on the priorkit
+    canvas, x along rows, and on MapTR's grid, where the same numbers are LiDAR-frame x, y)."""
+    grid = PRIORKIT_CANVAS if grid_name == "priorkit" else maptr_nuscenes_layout().grid
+    if grid_name == "maptr":
+        x_m, y_m = y_m, x_m  # keep the point inside the 30 m (x) x 60 m (y) grid
     params = _params(0.45, -0.3, theta)
     row, col = grid.metric_to_cell(x_m, y_m)
     out = warp_feature_map(_blob(grid, row, col), params, grid)
