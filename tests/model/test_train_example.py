@@ -5,16 +5,13 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import os
-import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
 
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("safetensors")
+import torch
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "examples" / "train_umpe.py"
@@ -34,23 +31,13 @@ def example() -> ModuleType:
     return _load_example()
 
 
-def _demo_shards(tmp_dir: Path) -> Path | None:
-    """Real shards for the test: $PRIORKIT_DEMO_SHARDS, else tests/data/shards, else out/demo, else the
-    bundled demo config extracted into ``tmp_dir`` (offline, well under a minute)."""
-    candidates = [os.environ.get("PRIORKIT_DEMO_SHARDS"), REPO / "tests" / "data" / "shards", REPO / "out" / "demo"]
-    for cand in candidates:
-        if cand and Path(cand).exists() and any(Path(cand).glob("**/*.parquet")):
-            return Path(cand)
-    demo = REPO / "examples" / "pittsburgh" / "demo.toml"
-    if not demo.exists():
-        return None
-    cmd = [sys.executable, "-m", "priorkit.cli", "extract", str(demo), "--out", str(tmp_dir / "demo")]
-    try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=180, check=False)
-    except (OSError, subprocess.TimeoutExpired):
-        return None
-    if done.returncode != 0 or not any((tmp_dir / "demo").glob("*.parquet")):
-        return None
+def _demo_shards(tmp_dir: Path) -> Path:
+    """Real shards: the bundled demo (a real Argoverse 2 log, real OSM; HD prior and ground truth from the
+    log's map) extracted into ``tmp_dir``."""
+    from priorkit import extract, load_config
+
+    report = extract(load_config(REPO / "examples" / "pittsburgh" / "demo.toml"), tmp_dir / "demo")
+    assert report.ok, report.failures
     return tmp_dir / "demo"
 
 
@@ -87,16 +74,9 @@ def test_overfits_one_fixed_synthetic_batch(example: ModuleType, tmp_path: Path)
 
 
 def test_overfits_one_fixed_batch_of_real_shards(example: ModuleType, tmp_path: Path) -> None:
-    tk = pytest.importorskip("priorkit.torch")
-    if not all(hasattr(tk, name) for name in ("PriorDataset", "collate_priors")):
-        pytest.skip("priorkit.torch has no PriorDataset / collate_priors yet")
-    shards = _demo_shards(tmp_path)
-    if shards is None:
-        pytest.skip("no demo shards (set PRIORKIT_DEMO_SHARDS, or make `priorkit extract "
-                    "examples/pittsburgh/demo.toml` work offline)")
-    batch = example.fixed_batch_from_shards(shards, batch_size=2, seed=0)
-    if not bool(batch["gt_present"].any()):
-        pytest.skip("the demo shards carry no ground truth yet")
+    batch = example.fixed_batch_from_shards(_demo_shards(tmp_path), batch_size=2, seed=0)
+    assert bool(batch["gt_present"].all()) and bool(batch["gt_mask"].any())
+    assert bool(batch["present"][:, :2].all())  # HD and SD priors are real, not padding
     _overfit(example, batch, tmp_path)
 
 
