@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+import torch
 
 from torch.utils.data import DataLoader  # noqa: E402
 
@@ -73,7 +73,10 @@ def test_demo_batches_follow_the_contract(demo: Path) -> None:
     assert batch["sd_points"].shape == (b, n, 11, 2) and batch["sd_points"].dtype == torch.float32
     assert batch["sd_class"].shape == (b, n) and batch["sd_class"].dtype == torch.int64
     assert batch["sd_mask"].shape == (b, n) and batch["sd_mask"].dtype == torch.bool
-    assert batch["hd_points"].shape[:1] == (b,) and not batch["hd_mask"].any()
+    # The demo has an HD map: every frame's HD prior is present with real boundaries.
+    assert batch["hd_points"].shape[:1] == (b,) and batch["hd_mask"].any(dim=1).all()
+    assert bool(batch["present"][:, 0].all()) and bool(batch["gt_present"].all())
+    assert set(batch["hd_class"][batch["hd_mask"]].tolist()) == {2}
     for key in ("satellite", "sd_raster"):
         assert batch[key].shape == (b, 3, 200, 100) and batch[key].dtype == torch.uint8
         assert batch[key].is_contiguous()

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import pytest
 
-torch = pytest.importorskip("torch")
+import torch
 
 from priorkit.model import UMPE, UMPEConfig  # noqa: E402
 

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-torch = pytest.importorskip("torch")
+import torch
 
 from priorkit.model import PRIORKIT_CANVAS, UMPE, UMPEConfig  # noqa: E402
 from priorkit.model.bev_layout import NUSCENES_LIDAR_IN_EGO, identity_layout, maptr_nuscenes_layout  # noqa: E402

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import pytest
 
-torch = pytest.importorskip("torch")
+import torch
 
 from priorkit.model import PAPER_PARAMS_M, UMPE, UMPEConfig  # noqa: E402
 from priorkit.model.cross_attention import DualCrossAttention  # noqa: E402
