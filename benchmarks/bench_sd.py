@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import math
 import sys
 import tempfile
 import time
@@ -38,7 +37,7 @@ from priorkit.schemas import SD_DRAW_ORDER, SD_PALETTE_RGB  # noqa: E402
 from priorkit.shards.parquet import write_parquet_shard  # noqa: E402
 from priorkit.shards.schema import FrameRecord, arrow_schema, records_to_table  # noqa: E402
 from priorkit.sources.logs import LogFrames  # noqa: E402
-from priorkit.sources.osm import _read, project_roads  # noqa: E402
+from priorkit.sources.osm import _read, project_roads, read_osm_roads  # noqa: E402
 
 OSM = ROOT / "examples/pittsburgh/data/pittsburgh.osm.pbf"
 
@@ -55,9 +54,9 @@ def _frames(crs, poses: np.ndarray) -> LogFrames:
 def run_priorkit(frames: LogFrames, out: Path, frames_per_shard: int = 1000) -> float:
     config = RunConfig(frames=FramesConfig(source="gps"), sd=SdConfig(osm=OSM))
     config = config.replace(output=__import__("dataclasses").replace(config.output, frames_per_shard=frames_per_shard))
-    roads = _read(OSM)
+    read_osm_roads(OSM)  # parsed once per process (cached): a warm run, as the issue asks
     t0 = time.perf_counter()
-    extractor = LogExtractor.for_log(config, frames, roads)
+    extractor = LogExtractor.for_log(config, frames)
     for shard_index, positions in extractor.shard_tasks():
         result = _write_shard(extractor, out, shard_index, positions)
         assert result.error is None, result.error

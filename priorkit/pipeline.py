@@ -22,9 +22,15 @@ import priorkit
 from priorkit.config import EgoWindow, RunConfig
 from priorkit.errors import ConfigError, PriorkitError, ShardError
 from priorkit.executors import run_tasks
-from priorkit.priors.base import NOT_CONFIGURED, Absent, Pose
-from priorkit.priors.sd_raster import draw_sd_raster, encode_png
-from priorkit.priors.sd_vector import OUTSIDE_COVERAGE, frame_segments, sd_coverage, sd_vector_prior, window_corners_world
+from priorkit.priors.base import NOT_CONFIGURED, Absent
+from priorkit.priors.sd_raster import encode_sd_raster
+from priorkit.priors.sd_vector import (
+    OUTSIDE_COVERAGE,
+    batch_segments,
+    sd_coverage,
+    sd_vector_priors,
+    window_corners_world,
+)
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, load_manifest, shard_index_of, shard_stem
 from priorkit.shards.parquet import write_parquet_shard
@@ -243,11 +249,33 @@ class LogExtractor:
             priorkit_version=priorkit.__version__,
         )
 
-    def record(self, i: int) -> FrameRecord:
-        """Extract every prior of the frame at position ``i``."""
+    def records(self, positions: np.ndarray) -> list[FrameRecord]:
+        """Extract every prior of the frames at ``positions`` (a shard's frames; SD vectorised over them).
+
+        Raises:
+            ShardError: a frame's extraction failed for a reason that is not a PriorkitError (the message
+                names the log and frame).
+        """
+        frames = self.frames
+        positions = np.asarray(positions, dtype=np.int64)
+        sd_batch = self._sd_batch(positions)
+        out = []
+        for k, i in enumerate(positions.tolist()):
+            try:
+                out.append(self._record(i, sd_batch[k]))
+            except PriorkitError:
+                raise
+            except Exception as exc:  # a bug or a bad value in one frame: name the frame, lose nothing else
+                raise ShardError(
+                    f"log {frames.log_id} frame {int(frames.frame_index[i])}: extraction failed "
+                    f"({type(exc).__name__}: {exc})"
+                ) from exc
+        return out
+
+    def _record(self, i: int, sd_pair: tuple[Any, Any]) -> FrameRecord:
         frames = self.frames
         pose = frames.pose(i)
-        sd, sd_raster = self._sd(i, pose)
+        sd, sd_raster = sd_pair
         not_configured = Absent(NOT_CONFIGURED)
         hd, hd_offset = self.hd.extract(pose) if self.hd is not None else (not_configured, None)
         gt = self.gt.extract(pose) if self.gt is not None else not_configured
@@ -271,17 +299,25 @@ class LogExtractor:
             hd_offset=hd_offset,
         )
 
-    def _sd(self, i: int, pose: Pose) -> tuple[Any, Any]:
+    def _sd_batch(self, positions: np.ndarray) -> list[tuple[Any, Any]]:
+        """(SD vector prior, SD raster) of each frame at ``positions``, or their Absent reasons."""
         if self.network is None:
             reason = Absent(self.sd_reason or NOT_CONFIGURED)
-            return reason, reason
-        if not self.sd_covered[i]:
-            return Absent(OUTSIDE_COVERAGE), Absent(OUTSIDE_COVERAGE)
-        window, sd_cfg = self.config.window, self.config.sd
-        segments = frame_segments(self.network, self.chunks[self.chunk_offsets[i] : self.chunk_offsets[i + 1]], pose)
-        vector = sd_vector_prior(segments, window, self.network.sd_class)
-        raster = encode_png(draw_sd_raster(segments, window, sd_cfg.line_width_m, sd_cfg.antialias))
-        return vector, raster
+            return [(reason, reason)] * positions.size
+        outside = Absent(OUTSIDE_COVERAGE)
+        out: list[tuple[Any, Any]] = [(outside, outside)] * positions.size
+        inside = np.flatnonzero(self.sd_covered[positions])
+        if inside.size == 0:
+            return out
+        frames, window, sd_cfg = self.frames, self.config.window, self.config.sd
+        batch = batch_segments(
+            self.network, self.chunk_offsets, self.chunks, positions[inside], frames.x_m, frames.y_m, frames.yaw_rad
+        )
+        vectors = sd_vector_priors(batch, window, self.network.sd_class)
+        for k, j in enumerate(inside.tolist()):
+            raster = encode_sd_raster(batch.of_frame(k), window, sd_cfg.line_width_m, sd_cfg.antialias)
+            out[j] = (vectors[k], raster)
+        return out
 
     def shard_tasks(self) -> list[tuple[int, np.ndarray]]:
         """(shard_index, frame positions) for every shard of this log."""
@@ -290,7 +326,7 @@ class LogExtractor:
 
 def shard_tasks(frames: LogFrames, frames_per_shard: int) -> list[tuple[int, np.ndarray]]:
     """(shard_index, frame positions) for every shard of a log: a pure function of the frame indices."""
-    shard = frames.frame_index // frames_per_shard
+    shard = shard_index_of(frames.frame_index, frames_per_shard)
     return [(int(s), np.flatnonzero(shard == s)) for s in np.unique(shard)]
 
 
@@ -331,18 +367,8 @@ _WORKER_OUT: Path | None = None
 def _write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, positions: np.ndarray) -> ShardResult:
     frames = extractor.frames
     config = extractor.config
-    records = []
     try:
-        for i in positions.tolist():
-            try:
-                records.append(extractor.record(i))
-            except PriorkitError:
-                raise
-            except Exception as exc:  # a bug or a bad value in one frame: name the frame, lose nothing else
-                raise ShardError(
-                    f"log {frames.log_id} frame {int(frames.frame_index[i])}: extraction failed "
-                    f"({type(exc).__name__}: {exc})"
-                ) from exc
+        records = extractor.records(positions)
         metadata = extractor.metadata()
         schema = arrow_schema(config.window.points_per_polyline, metadata)
         table = records_to_table(records, schema)
@@ -596,7 +622,7 @@ def plan(config: RunConfig) -> list[dict[str, Any]]:
             "rate_hz": config.frames.effective_rate_hz,
             "crs": frames.crs.to_json(),
             "bbox_lonlat": list(log_bbox_lonlat(frames, config.window)) if len(frames) else None,
-            "shards": len(np.unique(frames.frame_index // config.output.frames_per_shard)),
+            "shards": len(shard_tasks(frames, config.output.frames_per_shard)),
         }
         splits = [s for s in frames.split.tolist() if s is not None]
         if splits:

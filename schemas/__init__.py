@@ -25,6 +25,7 @@ __all__ = [
     "SD_PALETTE_RGB",
     "ELEMENT_PALETTE_RGB",
     "SD_DRAW_ORDER",
+    "SD_BACKGROUND_RGB",
     "osm_highway_class",
 ]
 
@@ -61,6 +62,8 @@ SD_PALETTE_RGB: tuple[tuple[int, int, int], ...] = tuple(
 ELEMENT_PALETTE_RGB: tuple[tuple[int, int, int], ...] = tuple(
     tuple(_CLASSES["element_classes"]["palette_rgb"][n]) for n in ELEMENT_CLASS_NAMES
 )
+#: RGB of SD-raster pixels with no road.
+SD_BACKGROUND_RGB: tuple[int, int, int] = tuple(_CLASSES["sd_classes"]["background_rgb"])
 #: SD class ids in drawing order (minor classes first, so major roads are drawn on top).
 SD_DRAW_ORDER: tuple[int, ...] = tuple(SD_CLASS_NAMES.index(n) for n in _CLASSES["sd_classes"]["draw_order"])
 

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -17,7 +15,6 @@ import pytest
 import shapely
 
 from priorkit import extract, load_config
-from priorkit.config import config_from_dict
 from priorkit.errors import ConfigError
 from priorkit.geometry.projection import av2_city_crs
 from priorkit.shards.files import sha256_of_file

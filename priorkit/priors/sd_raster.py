@@ -17,11 +17,13 @@ import numpy as np
 from priorkit.config import EgoWindow
 from priorkit.priors.base import EncodedImage
 from priorkit.priors.sd_vector import EgoSegments
-from priorkit.schemas import SD_DRAW_ORDER, SD_PALETTE_RGB
+from priorkit.schemas import SD_BACKGROUND_RGB, SD_DRAW_ORDER, SD_PALETTE_RGB
 
-__all__ = ["draw_sd_raster", "encode_png", "line_thickness_px"]
+__all__ = ["draw_sd_index", "draw_sd_raster", "encode_sd_raster", "encode_png", "encode_png_indexed", "line_thickness_px"]
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: Index 0 is the background, index c + 1 SD class c.
+_PALETTE_LUT = np.array([SD_BACKGROUND_RGB, *SD_PALETTE_RGB], dtype=np.uint8)
 _SHIFT = 4  # sub-pixel bits for cv2's fixed-point coordinates
 _MAX_PX = 1 << 20  # keep fixed-point coordinates far from int32 overflow
 
@@ -44,26 +46,83 @@ def _cv2_thickness(width_px: int) -> int:
     return 1 if width_px <= 1 else width_px - 1
 
 
-def draw_sd_raster(segments: EgoSegments, window: EgoWindow, line_width_m: float, antialias: bool = False) -> np.ndarray:
-    """Draw a frame's road segments; returns an [H, W, 3] uint8 RGB canvas (background black)."""
-    canvas = np.zeros((window.height_px, window.width_px, 3), dtype=np.uint8)
-    if segments.p0.shape[0] == 0:
-        return canvas
-    thickness = _cv2_thickness(line_thickness_px(window, line_width_m))
-    line_type = cv2.LINE_AA if antialias else cv2.LINE_8
+def _fixed_point_segments(segments: EgoSegments, window: EgoWindow) -> np.ndarray:
     uv0 = window.ego_to_pixel(segments.p0)
     uv1 = window.ego_to_pixel(segments.p1)
     pts = np.stack([uv0, uv1], axis=1)  # [S, 2, 2]
-    pts = np.clip(np.round(pts * (1 << _SHIFT)), -_MAX_PX * (1 << _SHIFT), _MAX_PX * (1 << _SHIFT)).astype(np.int32)
+    lim = _MAX_PX * (1 << _SHIFT)
+    return np.clip(np.round(pts * (1 << _SHIFT)), -lim, lim).astype(np.int32)
+
+
+def draw_sd_index(segments: EgoSegments, window: EgoWindow, line_width_m: float) -> np.ndarray:
+    """Draw a frame's road segments as class indices: [H, W] uint8, 0 = no road, c + 1 = SD class c.
+
+    No anti-aliasing: every drawn pixel belongs to exactly one class (the last drawn, in draw order).
+    """
+    canvas = np.zeros((window.height_px, window.width_px), dtype=np.uint8)
+    if segments.p0.shape[0] == 0:
+        return canvas
+    thickness = _cv2_thickness(line_thickness_px(window, line_width_m))
+    pts = _fixed_point_segments(segments, window)
+    present = set(np.unique(segments.sd_class).tolist())
+    for cls in SD_DRAW_ORDER:
+        if cls in present:
+            cv2.polylines(canvas, pts[segments.sd_class == cls], False, cls + 1, thickness, cv2.LINE_8, _SHIFT)
+    return canvas
+
+
+def draw_sd_raster(segments: EgoSegments, window: EgoWindow, line_width_m: float, antialias: bool = False) -> np.ndarray:
+    """Draw a frame's road segments; returns an [H, W, 3] uint8 RGB canvas (background black)."""
+    if not antialias:
+        return _PALETTE_LUT[draw_sd_index(segments, window, line_width_m)]
+    canvas = np.empty((window.height_px, window.width_px, 3), dtype=np.uint8)
+    canvas[:] = SD_BACKGROUND_RGB
+    if segments.p0.shape[0] == 0:
+        return canvas
+    thickness = _cv2_thickness(line_thickness_px(window, line_width_m))
+    pts = _fixed_point_segments(segments, window)
     for cls in SD_DRAW_ORDER:
         sel = segments.sd_class == cls
         if sel.any():
-            cv2.polylines(canvas, pts[sel], False, SD_PALETTE_RGB[cls], thickness, line_type, _SHIFT)
+            cv2.polylines(canvas, pts[sel], False, SD_PALETTE_RGB[cls], thickness, cv2.LINE_AA, _SHIFT)
     return canvas
+
+
+def encode_sd_raster(segments: EgoSegments, window: EgoWindow, line_width_m: float, antialias: bool = False) -> EncodedImage:
+    """The SD raster prior of a frame as PNG (an 8-bit palette PNG unless anti-aliased).
+
+    Any PNG reader decodes it to the same [H, W, 3] RGB image :func:`draw_sd_raster` returns.
+    """
+    if antialias:
+        return encode_png(draw_sd_raster(segments, window, line_width_m, antialias=True))
+    return encode_png_indexed(draw_sd_index(segments, window, line_width_m), _PALETTE_LUT)
 
 
 def _png_chunk(tag: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+
+def encode_png_indexed(index: np.ndarray, palette_rgb: np.ndarray, level: int = 1) -> EncodedImage:
+    """Losslessly encode an [H, W] uint8 index image with an [K, 3] uint8 RGB palette as an 8-bit palette PNG.
+
+    A third of truecolour's bytes to compress; decoders expand it to [H, W, 3] RGB.
+    """
+    index = np.asarray(index)
+    palette_rgb = np.asarray(palette_rgb, dtype=np.uint8)
+    if index.dtype != np.uint8 or index.ndim != 2 or int(index.max(initial=0)) >= palette_rgb.shape[0]:
+        raise ValueError("encode_png_indexed needs an [H, W] uint8 image whose values index the palette")
+    h, w = index.shape
+    raw = np.zeros((h, w + 1), dtype=np.uint8)
+    raw[:, 1:] = index
+    header = struct.pack(">IIBBBBB", w, h, 8, 3, 0, 0, 0)
+    data = (
+        _PNG_SIGNATURE
+        + _png_chunk(b"IHDR", header)
+        + _png_chunk(b"PLTE", palette_rgb.tobytes())
+        + _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), level))
+        + _png_chunk(b"IEND", b"")
+    )
+    return EncodedImage(data=data, encoding="png")
 
 
 def encode_png(rgb: np.ndarray, level: int = 1) -> EncodedImage:

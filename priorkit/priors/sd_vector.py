@@ -3,7 +3,9 @@
 Pure given its source (a :class:`~priorkit.sources.osm.RoadNetwork`). Per log, :func:`window_corners_world`
 and one bulk index query give every frame's candidate chunks; per frame, :func:`frame_segments` moves
 those segments rigidly into the ego frame, and :func:`sd_vector_prior` clips them to the window and
-resamples every piece to P points.
+resamples every piece to P points. :func:`batch_segments` and :func:`sd_vector_priors` do the same for
+a whole shard's frames in one set of array operations (the pipeline's path): the per-frame cost is then
+a slice, not dozens of small NumPy calls.
 """
 
 from __future__ import annotations
@@ -18,7 +20,17 @@ from priorkit.geometry.projection import LogCRS
 from priorkit.priors.base import Pose, VectorPrior
 from priorkit.sources.osm import RoadNetwork
 
-__all__ = ["EgoSegments", "window_corners_world", "sd_coverage", "frame_segments", "sd_vector_prior", "OUTSIDE_COVERAGE"]
+__all__ = [
+    "EgoSegments",
+    "BatchSegments",
+    "window_corners_world",
+    "sd_coverage",
+    "frame_segments",
+    "batch_segments",
+    "sd_vector_prior",
+    "sd_vector_priors",
+    "OUTSIDE_COVERAGE",
+]
 
 OUTSIDE_COVERAGE = "outside OSM coverage"
 
@@ -96,3 +108,85 @@ def sd_vector_prior(segments: EgoSegments, window: EgoWindow, way_sd_class: np.n
     points = resample_pieces(pieces.coords, pieces.offsets, p).astype(np.float32)
     classes = np.asarray(way_sd_class, dtype=np.int8)[pieces.parent]
     return VectorPrior(points=points, classes=classes)
+
+
+@dataclass(frozen=True)
+class BatchSegments:
+    """The candidate road segments of many frames at once, each moved into its own frame's ego frame.
+
+    ``segments``: every frame's segments concatenated (frame f's are rows
+    ``frame_offsets[f]:frame_offsets[f+1]``), ``frame_offsets``: [F + 1].
+    """
+
+    segments: EgoSegments
+    frame_offsets: np.ndarray
+
+    def of_frame(self, f: int) -> EgoSegments:
+        """Frame f's segments."""
+        a, b = int(self.frame_offsets[f]), int(self.frame_offsets[f + 1])
+        s = self.segments
+        return EgoSegments(s.p0[a:b], s.p1[a:b], s.segment_id[a:b], s.parent[a:b], s.sd_class[a:b])
+
+
+def batch_segments(
+    network: RoadNetwork, chunk_offsets: np.ndarray, chunks: np.ndarray, positions: np.ndarray,
+    x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray,
+) -> BatchSegments:
+    """:func:`frame_segments` for the frames at ``positions``, in one set of array operations.
+
+    ``chunk_offsets`` / ``chunks``: every frame's candidate chunks (:meth:`RoadNetwork.query_windows`);
+    ``x_m``, ``y_m``, ``yaw_rad``: [F_log] poses, indexed by ``positions`` [F].
+    """
+    positions = np.asarray(positions, dtype=np.int64)
+    starts, stops = chunk_offsets[positions], chunk_offsets[positions + 1]
+    counts = stops - starts
+    idx = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + np.arange(int(counts.sum()))
+    frame_chunks = chunks[idx]
+    seg_start = network.chunk_start[frame_chunks]
+    seg_len = network.chunk_stop[frame_chunks] - seg_start
+    seg_frame_of_chunk = np.repeat(np.arange(positions.size), counts)
+    total = int(seg_len.sum())
+    seg = np.repeat(seg_start - np.concatenate([[0], np.cumsum(seg_len)[:-1]]), seg_len) + np.arange(total)
+    frame = np.repeat(seg_frame_of_chunk, seg_len)
+    start = network.seg_start[seg]
+    pos = positions[frame]
+    c, s = np.cos(yaw_rad[pos]), np.sin(yaw_rad[pos])
+    tx, ty = x_m[pos], y_m[pos]
+
+    def to_ego(points: np.ndarray) -> np.ndarray:
+        dx, dy = points[:, 0] - tx, points[:, 1] - ty
+        return np.column_stack([c * dx + s * dy, c * dy - s * dx])
+
+    segments = EgoSegments(
+        p0=to_ego(network.coords[start]),
+        p1=to_ego(network.coords[start + 1]),
+        segment_id=start,
+        parent=network.seg_parent[seg],
+        sd_class=network.seg_class[seg],
+    )
+    frame_offsets = np.searchsorted(frame, np.arange(positions.size + 1)).astype(np.int64)
+    return BatchSegments(segments, frame_offsets)
+
+
+def sd_vector_priors(batch: BatchSegments, window: EgoWindow, way_sd_class: np.ndarray) -> list[VectorPrior]:
+    """:func:`sd_vector_prior` of every frame of a batch, clipped and resampled all at once."""
+    s = batch.segments
+    n_frames = batch.frame_offsets.shape[0] - 1
+    frame = np.repeat(np.arange(n_frames), np.diff(batch.frame_offsets))
+    stride = int(way_sd_class.shape[0]) + 1
+    # A piece never continues across frames: its parent is (frame, way).
+    parent = frame * stride + s.parent
+    pieces = clip_segments_to_box(s.p0, s.p1, s.segment_id, parent, window.half_length_m, window.half_width_m)
+    p = window.points_per_polyline
+    if pieces.count:
+        points = resample_pieces(pieces.coords, pieces.offsets, p).astype(np.float32)
+        classes = np.asarray(way_sd_class, dtype=np.int8)[pieces.parent % stride]
+        piece_frame = pieces.parent // stride
+    else:
+        points = np.zeros((0, p, 2), np.float32)
+        classes = np.zeros(0, np.int8)
+        piece_frame = np.zeros(0, np.int64)
+    bounds = np.searchsorted(piece_frame, np.arange(n_frames + 1))
+    return [
+        VectorPrior(points=points[a:b], classes=classes[a:b]) for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist())
+    ]

@@ -24,8 +24,8 @@ MANIFEST_VERSION = 1
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
-def shard_index_of(frame_index: int, frames_per_shard: int) -> int:
-    """The shard a frame belongs to within its log: ``frame_index // frames_per_shard``."""
+def shard_index_of(frame_index: Any, frames_per_shard: int) -> Any:
+    """The shard a frame belongs to within its log: ``frame_index // frames_per_shard`` (int or array)."""
     return frame_index // frames_per_shard
 
 

@@ -136,3 +136,37 @@ def test_coverage_is_the_extract_bounds(network):
     inside = sd_coverage(bounds, WINDOW, CRS, x, y, np.zeros(3))
     # centre well inside; 11 m from the southern edge (window reaches 15-34 m); 8 m from the eastern edge
     assert inside.tolist() == [True, False, False]
+
+
+def test_batched_extraction_equals_frame_by_frame(network):
+    from priorkit.priors.sd_vector import batch_segments, sd_vector_priors
+
+    poses = drive_poses(network, 3000, spacing_m=2.0, seed=5)[::37]
+    x, y, yaw = poses[:, 0], poses[:, 1], poses[:, 2]
+    offsets, chunks = network.query_windows(window_corners_world(WINDOW, x, y, yaw))
+    positions = np.array([5, 0, 3, 4, 9, 12, 30, 31, 2])  # any order, any subset
+    batch = batch_segments(network, offsets, chunks, positions, x, y, yaw)
+    together = sd_vector_priors(batch, WINDOW, network.sd_class)
+    for k, i in enumerate(positions):
+        pose = Pose(int(i), 0, float(x[i]), float(y[i]), float(yaw[i]), 0.0, 0.0)
+        one = frame_segments(network, chunks[offsets[i] : offsets[i + 1]], pose)
+        alone = sd_vector_prior(one, WINDOW, network.sd_class)
+        np.testing.assert_allclose(together[k].points, alone.points, atol=1e-4)
+        np.testing.assert_array_equal(together[k].classes, alone.classes)
+        np.testing.assert_allclose(batch.of_frame(k).p0, one.p0, atol=1e-9)
+
+
+def test_palette_png_decodes_to_the_rgb_raster_with_opencv_and_pillow(frames):
+    import io
+
+    from PIL import Image
+
+    from priorkit.priors.sd_raster import encode_sd_raster
+
+    for segs in frames[:5]:
+        rgb = draw_sd_raster(segs, WINDOW, 1.5)
+        png = encode_sd_raster(segs, WINDOW, 1.5)
+        np.testing.assert_array_equal(decode_image(png), rgb)
+        np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(png.data)).convert("RGB")), rgb)
+    aa = encode_sd_raster(frames[0], WINDOW, 1.5, antialias=True)
+    np.testing.assert_array_equal(decode_image(aa), draw_sd_raster(frames[0], WINDOW, 1.5, antialias=True))
