@@ -408,9 +408,48 @@ def _worker_task(task: tuple[int, np.ndarray]) -> ShardResult:
     return _write_shard(_WORKER, _WORKER_OUT, task[0], task[1])
 
 
+#: Input files larger than this are fingerprinted by size and mtime rather than read through.
+_HASH_LIMIT_BYTES = 4 << 30
+
+
+def _fingerprint(path: Path) -> str:
+    """sha256 of a file (``size:mtime`` for files over 4 GiB, where reading them through costs minutes)."""
+    st = path.stat()
+    if st.st_size > _HASH_LIMIT_BYTES:
+        return f"size:{st.st_size}:mtime_ns:{st.st_mtime_ns}"
+    return sha256_of_file(path)
+
+
+def _run_inputs(config: RunConfig) -> dict[str, str]:
+    """Fingerprints of the run-level input files (a local OSM extract)."""
+    if config.sd is not None and config.sd.osm is not None:
+        return {f"osm:{config.sd.osm.name}": _fingerprint(config.sd.osm)}
+    return {}
+
+
+def _log_inputs(frames: LogFrames) -> dict[str, str]:
+    """Fingerprints of a log's own files: its pose file (or GPS log) and its HD map file."""
+    from priorkit.sources.av2 import POSE_FILE
+
+    files = []
+    src = frames.source_path
+    if src.is_file():
+        files.append(src)
+    elif (src / POSE_FILE).is_file():
+        files.append(src / POSE_FILE)
+    if frames.map_path is not None and Path(frames.map_path).is_file() and Path(frames.map_path) not in files:
+        files.append(Path(frames.map_path))
+    return {f.name: _fingerprint(f) for f in files}
+
+
 def _prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manifest:
     out_dir.mkdir(parents=True, exist_ok=True)
-    fresh = Manifest(config_hash=config.config_hash(), priorkit_version=priorkit.__version__, schema_version=SCHEMA_VERSION)
+    fresh = Manifest(
+        config_hash=config.config_hash(),
+        priorkit_version=priorkit.__version__,
+        schema_version=SCHEMA_VERSION,
+        inputs=_run_inputs(config),
+    )
     for tmp in out_dir.glob(".*.tmp-*"):
         tmp.unlink()  # leftovers of a killed run: never complete, never listed
     if not (out_dir / MANIFEST_NAME).exists():
@@ -424,6 +463,12 @@ def _prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manif
         raise ConfigError(
             f"{out_dir} holds shards of another config (hash {old.config_hash[:12]}, this one "
             f"{fresh.config_hash[:12]}); pass --overwrite to replace them or choose another --out"
+        )
+    changed = sorted(k for k in set(old.inputs) | set(fresh.inputs) if old.inputs.get(k) != fresh.inputs.get(k))
+    if changed:
+        raise ConfigError(
+            f"{out_dir} holds shards made from other input files ({', '.join(changed)} changed since); "
+            "pass --overwrite to redo them or choose another --out"
         )
     old.failures = []
     return old
@@ -483,11 +528,21 @@ def extract(
                 {"what": f"log {frames.log_id}", "error": f"{frames.source_path}: no frames at the configured rate"}
             )
             continue
+        inputs = _log_inputs(frames)
+        previous = manifest.logs.get(frames.log_id, {}).get("inputs")
+        if previous is not None and previous != inputs:
+            report.failures.append(
+                {"what": f"log {frames.log_id}", "error": f"its files changed since its shards were written "
+                 f"({', '.join(sorted(k for k in set(previous) | set(inputs) if previous.get(k) != inputs.get(k)))}); "
+                 "pass --overwrite to redo them"}
+            )
+            continue
         manifest.logs[frames.log_id] = {
             "source": str(frames.source_path.name),
             "frames": len(frames),
             "crs": frames.crs.to_json(),
             "split": sorted({s for s in frames.split.tolist() if s is not None}),
+            "inputs": inputs,
         }
         tasks = []
         for shard_index, positions in shard_tasks(frames, config.output.frames_per_shard):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -25,6 +26,7 @@ from priorkit.sources.osm import project_roads, read_osm_roads
 ROOT = Path(__file__).parents[1]
 DEMO = ROOT / "examples/pittsburgh/demo.toml"
 DATA = ROOT / "examples/pittsburgh/data"
+LOG_NAME = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 sys.path.insert(0, str(ROOT / "tests" / "data"))
 from drive import drive_poses, write_gps_log  # noqa: E402
 
@@ -223,3 +225,27 @@ def test_a_killed_run_keeps_finished_shards_and_the_rerun_finishes(tmp_path):
     assert not list(out.glob(".*.tmp-*"))
     for name, entry in final.shards.items():
         assert sha256_of_file(out / name) == entry.sha256
+
+
+def test_changed_inputs_are_not_mixed_with_old_shards(tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(DATA, data)
+    cfg_path = tmp_path / "demo.toml"
+    cfg_path.write_text(DEMO.read_text())
+    cfg = load_config(cfg_path)
+    extract(cfg, tmp_path / "out")
+    manifest = load_manifest(tmp_path / "out")
+    assert manifest.inputs == {"osm:pittsburgh.osm.pbf": sha256_of_file(DATA / "pittsburgh.osm.pbf")}
+    log_inputs = manifest.logs["adcf7d18-0510-35b0-a2fa-b4cea13a6d76"]["inputs"]
+    assert set(log_inputs) == {"city_SE3_egovehicle.feather", next((DATA / LOG_NAME / "map").glob("log_map_*")).name}
+    # A changed pose file: that log is refused (reported), nothing is overwritten silently.
+    pose = data / LOG_NAME / "city_SE3_egovehicle.feather"
+    import pyarrow.feather as feather
+
+    feather.write_feather(feather.read_table(pose).slice(0, 2000), pose)
+    report = extract(load_config(cfg_path), tmp_path / "out")
+    assert not report.ok and "changed since" in report.failures[0]["error"] and report.written == []
+    # A changed OSM extract: the whole run is refused up front.
+    (data / "pittsburgh.osm.pbf").write_bytes((DATA / "pittsburgh.osm.pbf").read_bytes() + b"\0")
+    with pytest.raises(ConfigError, match="pittsburgh.osm.pbf changed since"):
+        extract(load_config(cfg_path), tmp_path / "out")

@@ -51,13 +51,18 @@ class ShardEntry:
 
 @dataclass
 class Manifest:
-    """The manifest of an output folder (mutable while a run adds shards; saved atomically)."""
+    """The manifest of an output folder (mutable while a run adds shards; saved atomically).
+
+    ``inputs``: sha256 of the run-level input files (the OSM extract) by name; each ``logs`` entry holds
+    its own log's ``inputs``. A rerun whose inputs changed refuses to mix old and new shards.
+    """
 
     config_hash: str
     priorkit_version: str
     schema_version: str
     shards: dict[str, ShardEntry] = field(default_factory=dict)
     logs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    inputs: dict[str, str] = field(default_factory=dict)
     failures: list[dict[str, str]] = field(default_factory=list)
     created_utc: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
 
@@ -72,6 +77,7 @@ class Manifest:
             "priorkit_version": self.priorkit_version,
             "schema_version": self.schema_version,
             "config_hash": self.config_hash,
+            "inputs": self.inputs,
             "created_utc": self.created_utc,
             "updated_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "frames": sum(e.frames for e in self.shards.values() if e.format == "parquet")
@@ -95,6 +101,7 @@ class Manifest:
             schema_version=data["schema_version"],
             shards=shards,
             logs=dict(data.get("logs", {})),
+            inputs=dict(data.get("inputs", {})),
             failures=list(data.get("failures", [])),
             created_utc=data.get("created_utc", ""),
         )
