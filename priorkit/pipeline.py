@@ -664,6 +664,13 @@ def plan(config: RunConfig) -> list[dict[str, Any]]:
     from priorkit.fetch import overpass_osm_path, plan_tiles
 
     out: list[dict[str, Any]] = []
+    split_reports: dict[str, dict[str, Any]] = {}
+    if config.frames.source == "lanes":
+        for path in log_paths(config):
+            try:
+                split_reports.update({f.log_id: r for f, r in lane_frames_for_log(path, config.frames, config.window, config.hd)})
+            except PriorkitError:
+                pass  # the same error is reported below, by iter_log_frames
     for item in iter_log_frames(config):
         if isinstance(item, PriorkitError):
             out.append({"error": str(item)})
@@ -682,6 +689,8 @@ def plan(config: RunConfig) -> list[dict[str, Any]]:
         splits = [s for s in frames.split.tolist() if s is not None]
         if splits:
             entry["splits"] = {k: splits.count(k) for k in sorted(set(splits))}
+        if frames.log_id in split_reports:
+            entry["area_split"] = split_reports[frames.log_id]
         if not len(frames):
             out.append(entry)
             continue

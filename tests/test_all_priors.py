@@ -179,6 +179,10 @@ frames_per_shard = 1000
     assert summary["frames"] == 1126 + 784
     assert summary["frame_sources"] == {"lanes": summary["frames"]}
     assert summary["splits"] == {"train": 1126, "val": 784}
+    plan = json.loads(runner.invoke(app, ["plan", str(cfg), "--json"]).stdout.strip().splitlines()[0])
+    assert plan["splits"] == {"train": 1126, "val": 784}
+    report = plan["area_split"]
+    assert (report["train"], report["val"], report["dropped"], report["total"]) == (1126, 784, 2269, 4179)
     assert summary["presence"]["hd"] == {"present": summary["frames"]}
 
 

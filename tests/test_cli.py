@@ -17,7 +17,9 @@ DEMO = ROOT / "examples/pittsburgh/demo.toml"
 runner = CliRunner()
 
 
-@pytest.mark.parametrize("command", [[], ["extract"], ["plan"], ["inspect"], ["render"]])
+@pytest.mark.parametrize(
+    "command", [[], ["extract"], ["plan"], ["inspect"], ["render"], ["fetch"], ["validate"], ["align"]]
+)
 def test_every_command_has_help(command):
     result = runner.invoke(app, [*command, "--help"])
     assert result.exit_code == 0
