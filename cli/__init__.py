@@ -15,6 +15,7 @@ from typing import Any, Callable, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -44,7 +45,7 @@ def _logging(verbose: int, quiet: bool) -> None:
 
 
 def _fail(message: str, code: int = 1) -> None:
-    err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    err.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -133,7 +134,7 @@ def extract(
         )
     if report.failures:
         for f in report.failures[1:]:
-            err.print(f"  also failed: {f['what']}: {f['error']}", highlight=False, soft_wrap=True)
+            err.print(escape(f"  also failed: {f['what']}: {f['error']}"), highlight=False, soft_wrap=True)
         first = report.failures[0]
         _fail(f"{len(report.failures)} failure(s); first: {first['what']}: {first['error']}")
 
@@ -150,17 +151,17 @@ def plan(config: Path = CONFIG, verbose: int = VERBOSE, quiet: bool = QUIET,
     entries = run_plan(cfg)
     if as_json:
         for e in entries:
-            out.print(json.dumps(e), highlight=False, soft_wrap=True)
+            typer.echo(json.dumps(e))
         return
     for e in entries:
         if "error" in e:
-            err.print(f"[red]log error:[/] {e['error']}", highlight=False)
+            err.print(f"[red]log error:[/] {escape(e['error'])}", highlight=False)
             continue
         table = Table(title=f"log {e['log_id']}", show_header=False)
         for key, value in e.items():
             if key == "log_id":
                 continue
-            table.add_row(key, json.dumps(value) if isinstance(value, (dict, list)) else str(value))
+            table.add_row(key, escape(json.dumps(value) if isinstance(value, (dict, list)) else str(value)))
         out.print(table)
     if any("error" in e for e in entries):
         _fail("some logs cannot be read (see above)")
@@ -177,7 +178,7 @@ def inspect(out_dir: Path = typer.Argument(..., help="An output folder of `prior
     _logging(verbose, quiet)
     s = summarize(out_dir)
     if as_json:
-        out.print(json.dumps(s, indent=1), highlight=False, soft_wrap=True)
+        typer.echo(json.dumps(s, indent=1))
         return
     out.print(f"[bold]{s['dir']}[/]: {s['frames']} frames in {s['shards']} shard(s) ({', '.join(s['formats'])}), "
               f"{len(s['logs'])} log(s); schema v{s['schema_version']}, priorkit {s['priorkit_version']}, "
@@ -204,7 +205,7 @@ def inspect(out_dir: Path = typer.Argument(..., help="An output folder of `prior
     for a in s["attribution"]:
         out.print(f"attribution: {a}", highlight=False)
     for f in s["failures"]:
-        err.print(f"[yellow]failure recorded:[/] {f['what']}: {f['error']}", highlight=False)
+        err.print(f"[yellow]failure recorded:[/] {escape(f['what'] + ': ' + f['error'])}", highlight=False)
 
 
 @app.command()
@@ -262,7 +263,7 @@ def fetch(
         summary = run_fetch(cfg, token=token, progress=on_progress)
     for entry in summary.logs:
         if as_json:
-            out.print(json.dumps(entry), highlight=False, soft_wrap=True)
+            typer.echo(json.dumps(entry))
         elif not quiet:
             parts = [f"log {entry['log_id']}:"]
             if "osm" in entry:
@@ -291,7 +292,7 @@ def validate(
     _logging(verbose, quiet)
     report = validate_dir(out_dir, deep=not quick)
     for problem in report.problems:
-        err.print(str(problem), highlight=False, soft_wrap=True)
+        err.print(str(problem), highlight=False, soft_wrap=True, markup=False)
     if not report.ok:
         _fail(report.summary())
     if not quiet:
@@ -313,19 +314,35 @@ def align(
     results = run_align(_load(config))
     for r in results:
         if as_json:
-            out.print(json.dumps(r), highlight=False, soft_wrap=True)
+            typer.echo(json.dumps(r))
         elif "error" in r:
-            err.print(f"log {r.get('log_id', '?')}: {r['error']}", highlight=False)
+            err.print(f"log {r.get('log_id', '?')}: {r['error']}", highlight=False, markup=False)
         else:
             out.print(
-                f"log {r['log_id']}: OSM = HD moved by dx {r['dx_m']:+.2f} ± {r['sigma_dx_m']:.2f} m, "
-                f"dy {r['dy_m']:+.2f} ± {r['sigma_dy_m']:.2f} m, dtheta {r['dtheta_deg']:+.3f} ± "
-                f"{r['sigma_dtheta_deg']:.3f} deg; residual RMS {r['residual_before_rms_m']:.2f} m -> "
+                f"log {r['log_id']}: OSM = HD moved by {_pm(r, 'dx_m', 'm')}, {_pm(r, 'dy_m', 'm')}, "
+                f"{_pm(r, 'dtheta_deg', 'deg', 3)}; residual RMS {r['residual_before_rms_m']:.2f} m -> "
                 f"{r['residual_rms_m']:.2f} m over {r['matched']} of {r['samples']} samples",
                 highlight=False,
+                markup=False,
             )
+            if "corrections_entry" in r:
+                ((loc, corr),) = r["corrections_entry"].items()
+                out.print(
+                    f"  [hd] corrections entry: {loc} = [{corr[0]:.3f}, {corr[1]:.3f}, {corr[2]:.6f}]",
+                    highlight=False,
+                    markup=False,
+                )
     if any("error" in r for r in results):
         _fail("the offset could not be estimated for some logs (see above)")
+
+
+def _pm(r: dict[str, Any], key: str, unit: str, digits: int = 2) -> str:
+    """``key value ± sigma unit``, or ``key unconstrained`` where the roads do not fix that axis."""
+    value, sigma = r.get(key), r.get(f"sigma_{key}")
+    if value is None:
+        return f"{key} unconstrained"
+    spread = f" ± {sigma:.{digits}f}" if sigma is not None else ""
+    return f"{key} {value:+.{digits}f}{spread} {unit}"
 
 
 def main() -> None:
@@ -333,7 +350,7 @@ def main() -> None:
     try:
         app()
     except PriorkitError as exc:
-        err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(1)
     except KeyboardInterrupt:
         err.print("interrupted; finished shards are kept, rerun to finish the rest", highlight=False)
@@ -341,7 +358,7 @@ def main() -> None:
     except Exception as exc:  # pragma: no cover - a bug: say so in one line, details with -vv
         if os.environ.get("PRIORKIT_VERBOSE", "0") not in ("", "0", "1"):
             traceback.print_exc()
-        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {exc} (rerun with -vv for the traceback)",
+        err.print(f"[bold red]internal error:[/] {escape(f'{type(exc).__name__}: {exc}')} (rerun with -vv for the traceback)",
                   highlight=False, soft_wrap=True)
         sys.exit(2)
 

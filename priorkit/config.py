@@ -198,6 +198,8 @@ class SdConfig:
             )
         if not self.line_width_m > 0:
             raise ConfigError(f"[sd] line_width_m must be positive, got {self.line_width_m!r}")
+        if not self.overpass_tile_deg > 0:
+            raise ConfigError(f"[sd] overpass_tile_deg must be positive, got {self.overpass_tile_deg!r}")
 
 
 @dataclass(frozen=True)
@@ -213,6 +215,14 @@ class HdPerturbation:
     sigma_theta_rad: float = 0.0
     dropout: float = 0.0
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_x_m", "sigma_y_m", "sigma_theta_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"[hd.perturb] {name} must be a number >= 0, got {value!r}")
+        if not 0.0 <= self.dropout <= 1.0:
+            raise ConfigError(f"[hd.perturb] dropout must be within [0, 1], got {self.dropout!r}")
 
 
 @dataclass(frozen=True)
@@ -265,6 +275,11 @@ class SatelliteConfig:
             raise ConfigError(f"[satellite] jpeg_quality must be 1..100, got {self.jpeg_quality!r}")
         if self.tile_size_px not in (256, 512):
             raise ConfigError(f"[satellite] tile_size_px must be 256 or 512, got {self.tile_size_px!r}")
+        for name in ("requests_per_second", "timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"[satellite] {name} must be positive, got {getattr(self, name)!r}")
+        if self.max_concurrency < 1 or self.max_retries < 0:
+            raise ConfigError("[satellite] max_concurrency must be >= 1 and max_retries >= 0")
 
 
 OUTPUT_FORMATS = ("parquet", "mcap")
@@ -315,16 +330,40 @@ class RunConfig:
         """sha256 (hex) of everything that decides the shards' content.
 
         Covers the window, frames, priors and output sections, with paths made relative to the config
-        file, so that a clean clone elsewhere hashes the same. The cache location and the config's own
-        path are excluded; no secret is ever part of the config.
+        file, so that a clean clone elsewhere hashes the same. The cache location, the config's own path
+        and fetch-only settings (rate limit, retries, timeouts, Overpass tiling) are excluded; no secret
+        is ever part of the config.
         """
         base = self.path.parent if self.path is not None else Path.cwd()
         payload = {
             name: _canonical(getattr(self, name), base)
             for name in ("window", "frames", "sd", "hd", "satellite", "output")
         }
+        # How data is fetched does not change what it is.
+        for section, keys in _FETCH_ONLY.items():
+            if isinstance(payload.get(section), dict):
+                for key in keys:
+                    payload[section].pop(key, None)
+        sat = payload.get("satellite")
+        if isinstance(sat, dict):
+            sat["tiles"] = _relative_tiles(sat["tiles"], base)
         text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
+
+
+#: Settings that change how data is fetched, not the shards: left out of the config hash.
+_FETCH_ONLY = {
+    "sd": ("overpass_tile_deg",),
+    "satellite": ("requests_per_second", "max_concurrency", "timeout_s", "max_retries"),
+}
+
+
+def _relative_tiles(tiles: str, base: Path) -> str:
+    """An ``mbtiles:`` / ``dir:`` source with its path relative to the config (for the hash)."""
+    for prefix in ("mbtiles:", "dir:"):
+        if tiles.startswith(prefix):
+            return prefix + str(_canonical(Path(tiles[len(prefix):]), base))
+    return tiles
 
 
 def _canonical(value: Any, base: Path) -> Any:

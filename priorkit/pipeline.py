@@ -20,7 +20,7 @@ import numpy as np
 
 import priorkit
 from priorkit.config import EgoWindow, RunConfig
-from priorkit.errors import ConfigError, PriorkitError, ShardError
+from priorkit.errors import ConfigError, InputError, PriorkitError, ShardError
 from priorkit.executors import run_tasks
 from priorkit.priors.base import NOT_CONFIGURED, Absent
 from priorkit.priors.sd_raster import encode_sd_raster
@@ -108,13 +108,26 @@ def iter_log_frames(config: RunConfig) -> Iterator[LogFrames | PriorkitError]:
 
 
 def _iter_entries(config: RunConfig) -> Iterator[tuple[Path, LogFrames | PriorkitError]]:
+    """(config entry, its frames or the error reading them) for every log; a log id seen twice is an error."""
+    seen: dict[str, Path] = {}
     for path in log_paths(config):
         try:
             logs = read_log_frames(config, path)
         except PriorkitError as exc:
             yield path, exc
             continue
+        except Exception as exc:  # a reader bug or an input it did not foresee: report it, go on
+            log.debug("reading %s failed", path, exc_info=True)
+            yield path, InputError(f"{path} cannot be read ({type(exc).__name__}: {exc}); check the file")
+            continue
         for frames in logs:
+            if frames.log_id in seen:
+                yield path, ConfigError(
+                    f"log id {frames.log_id!r} of {frames.source_path} is also the id of {seen[frames.log_id]}; "
+                    "shards are named by log id, so give the logs distinct names (folder or file stem)"
+                )
+                continue
+            seen[frames.log_id] = frames.source_path
             yield path, frames
 
 
@@ -211,10 +224,13 @@ class LogExtractor:
         if roads is not None:
             network = project_roads(roads, frames.crs)
             covered = sd_coverage(roads.bounds_lonlat, window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
-            offsets, chunks = network.query_windows(window_corners_world(window, frames.x_m, frames.y_m, frames.yaw_rad))
+            # Grown by half a line width and a pixel: a road just outside the window still paints its edge.
+            margin_m = config.sd.line_width_m / 2.0 + window.resolution_m
+            corners = window_corners_world(window, frames.x_m, frames.y_m, frames.yaw_rad, margin_m=margin_m)
+            offsets, chunks = network.query_windows(corners)
             sources["sd"] = {**roads.describe(), "line_width_m": config.sd.line_width_m, "antialias": config.sd.antialias}
             if config.sd.overpass is not None:
-                sources["sd"]["endpoint"] = config.sd.overpass
+                sources["sd"]["endpoint"] = config.sd.overpass.split("?", 1)[0]  # never a key in a query
         else:
             sources["sd"] = {"kind": "absent", "reason": sd_reason}
         hd = gt = None
@@ -258,7 +274,15 @@ class LogExtractor:
         """
         frames = self.frames
         positions = np.asarray(positions, dtype=np.int64)
-        sd_batch = self._sd_batch(positions)
+        try:
+            sd_batch = self._sd_batch(positions)
+        except PriorkitError:
+            raise
+        except Exception as exc:
+            first, last = int(frames.frame_index[positions[0]]), int(frames.frame_index[positions[-1]])
+            raise ShardError(
+                f"log {frames.log_id} frames {first}..{last}: SD extraction failed ({type(exc).__name__}: {exc})"
+            ) from exc
         out = []
         for k, i in enumerate(positions.tolist()):
             try:
@@ -454,11 +478,22 @@ def _prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manif
         tmp.unlink()  # leftovers of a killed run: never complete, never listed
     if not (out_dir / MANIFEST_NAME).exists():
         return fresh
-    old = load_manifest(out_dir)
     if overwrite:
-        for name in old.shards:
+        try:
+            old_names = list(load_manifest(out_dir).shards)
+        except ShardError:
+            log.warning("%s: the old manifest is unreadable; its shards are replaced as they are rewritten", out_dir)
+            old_names = []
+        for name in old_names:
             (out_dir / name).unlink(missing_ok=True)
+        fresh.save(out_dir)  # never a manifest listing shards that are gone
         return fresh
+    old = load_manifest(out_dir)
+    if old.schema_version.split(".")[0] != SCHEMA_VERSION.split(".")[0] or old.priorkit_version != fresh.priorkit_version:
+        raise ConfigError(
+            f"{out_dir} was written by priorkit {old.priorkit_version} (schema v{old.schema_version}); this is "
+            f"priorkit {fresh.priorkit_version} (schema v{SCHEMA_VERSION}): pass --overwrite to redo its shards"
+        )
     if old.config_hash != fresh.config_hash:
         raise ConfigError(
             f"{out_dir} holds shards of another config (hash {old.config_hash[:12]}, this one "
@@ -839,7 +874,12 @@ def align(config: RunConfig) -> list[dict[str, Any]]:
                 results.append({"log_id": frames.log_id, "error": f"no OSM roads: {reason}"})
                 continue
             result = estimate_offset(project_roads(roads, frames.crs), hd_map)
-            results.append({"log_id": frames.log_id, **result.to_json()})
+            entry = {"log_id": frames.log_id, **result.to_json()}
+            if frames.crs.name.startswith("nuscenes:"):
+                location = frames.crs.name.split(":", 1)[1]
+                previous = tuple(config.hd.corrections.get(location, (0.0, 0.0, 0.0))) if config.hd else (0.0, 0.0, 0.0)
+                entry["corrections_entry"] = {location: list(result.as_correction(previous))}
+            results.append(entry)
         except PriorkitError as exc:
             results.append({"log_id": frames.log_id, "error": str(exc)})
     return results

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from priorkit.config import EgoWindow
+from priorkit.errors import ShardError
 from priorkit.priors.base import Absent, ElementSet, EncodedImage, VectorPrior
 from priorkit.schemas import ELEMENT_CLASS_NAMES, ELEMENT_PALETTE_RGB, SD_CLASS_NAMES, SD_PALETTE_RGB
 from priorkit.shards.schema import FrameRecord
@@ -26,7 +27,7 @@ def decode_image(image: EncodedImage) -> np.ndarray:
     """Decode an encoded PNG / JPEG to [H, W, 3] uint8 RGB."""
     bgr = cv2.imdecode(np.frombuffer(image.data, dtype=np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise ValueError("image bytes do not decode")
+        raise ShardError(f"a {image.encoding} image in the shard does not decode; run `priorkit validate` on its folder")
     return bgr[..., ::-1].copy()
 
 

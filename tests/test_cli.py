@@ -98,3 +98,15 @@ def test_mcap_only_output_inspects_renders_and_validates(tmp_path):
     (out / "stray.parquet").write_bytes(b"not a shard")
     invalid = runner.invoke(app, ["validate", str(out)])
     assert invalid.exit_code == 1 and "stray.parquet" in invalid.output
+
+
+def test_align_on_the_real_log():
+    result = runner.invoke(app, ["align", str(DEMO), "--json"])
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.stdout.strip().splitlines()[0])
+    # OSM (2018) against the Argoverse 2 map of this log: a metre-level lateral offset, well determined.
+    assert abs(r["dx_m"]) < 1.5 and -4.0 < r["dy_m"] < -1.0 and abs(r["dtheta_deg"]) < 1.0
+    assert r["sigma_dy_m"] < 1.0 and r["residual_rms_m"] < r["residual_before_rms_m"]
+    assert r["matched"] > 300
+    text = runner.invoke(app, ["align", str(DEMO)])
+    assert text.exit_code == 0 and "OSM = HD moved by dx_m" in text.stdout and "residual RMS" in text.stdout

@@ -64,6 +64,10 @@ def _write(tmp_path: Path, body: str) -> Path:
         ('[frames]\nsource = "av2"\n[window]\nresolution_m = -1\n', "positive"),
         ('[frames]\nsource = "av2"\n[output]\nformat = ["csv"]\n', "format"),
         ("[sd]\nosm = 'x.osm.pbf'\n", r"\[frames\] section is required"),
+        ('[frames]\nsource = "av2"\n[hd.perturb]\ndropout = 1.5\n', r"dropout must be within \[0, 1\]"),
+        ('[frames]\nsource = "av2"\n[hd.perturb]\nsigma_x_m = -1.0\n', "sigma_x_m must be a number >= 0"),
+        ('[frames]\nsource = "av2"\n[satellite]\nrequests_per_second = 0\n', "requests_per_second must be positive"),
+        ('[frames]\nsource = "av2"\n[hd]\ncorrections = { boston = [0.0, 0.0, 0.0] }\n', "unknown nuScenes location"),
         ("not toml ===", "not valid TOML"),
     ],
 )
@@ -71,3 +75,15 @@ def test_bad_configs_say_what_is_wrong(tmp_path, body, message):
     with pytest.raises(ConfigError, match=message) as info:
         load_config(_write(tmp_path, body))
     assert "pk.abc" not in str(info.value)
+
+
+def test_fetch_only_settings_do_not_change_the_config_hash(tmp_path):
+    base = '[frames]\nsource = "av2"\n[satellite]\ntiles = "dir:tiles"\n'
+    a = load_config(_write(tmp_path, base))
+    b = load_config(_write(tmp_path, base + "requests_per_second = 2.0\nmax_retries = 9\ntimeout_s = 3.0\n"))
+    c = load_config(_write(tmp_path, base + 'encoding = "png"\n'))
+    assert a.config_hash() == b.config_hash() != c.config_hash()
+    assert a.satellite.tiles == "dir:" + str((tmp_path / "tiles").resolve())  # resolved next to the config
+    moved = tmp_path / "elsewhere"
+    moved.mkdir()
+    assert load_config(_write(moved, base)).config_hash() == a.config_hash()  # and hashed relative to it

@@ -16,7 +16,7 @@ import pytest
 import shapely
 
 from priorkit import extract, load_config
-from priorkit.errors import ConfigError
+from priorkit.errors import ConfigError, PriorkitError
 from priorkit.geometry.projection import av2_city_crs
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import load_manifest
@@ -249,3 +249,26 @@ def test_changed_inputs_are_not_mixed_with_old_shards(tmp_path):
     (data / "pittsburgh.osm.pbf").write_bytes((DATA / "pittsburgh.osm.pbf").read_bytes() + b"\0")
     with pytest.raises(ConfigError, match="pittsburgh.osm.pbf changed since"):
         extract(load_config(cfg_path), tmp_path / "out")
+
+
+def test_two_logs_with_one_id_are_refused_not_mixed(tmp_path):
+    crs = av2_city_crs("PIT")
+    net = project_roads(read_osm_roads(DATA / "pittsburgh.osm.pbf"), crs)
+    for day in ("day1", "day2"):
+        (tmp_path / day).mkdir()
+        write_gps_log(tmp_path / day / "drive.parquet", crs, drive_poses(net, 20, seed=len(day)))
+    cfg = _gps_config(tmp_path, [str(tmp_path / "day1/drive.parquet"), str(tmp_path / "day2/drive.parquet")])
+    report = extract(load_config(cfg), tmp_path / "out")
+    assert not report.ok and len(report.failures) == 1
+    assert "log id 'drive'" in report.failures[0]["error"] and "day1" in report.failures[0]["error"]
+    assert report.frames_written == 20
+
+
+def test_overwrite_repairs_a_corrupt_manifest(tmp_path):
+    cfg = load_config(DEMO)
+    extract(cfg, tmp_path)
+    (tmp_path / "manifest.json").write_text("{ not json")
+    with pytest.raises(PriorkitError, match="corrupt"):
+        extract(cfg, tmp_path)
+    report = extract(cfg, tmp_path, overwrite=True)
+    assert report.ok and len(load_manifest(tmp_path).shards) == 2

@@ -50,9 +50,15 @@ class EgoSegments:
     sd_class: np.ndarray
 
 
-def window_corners_world(window: EgoWindow, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
-    """The window's four corners for every pose, [F, 4, 2] metres in the log CRS."""
+def window_corners_world(
+    window: EgoWindow, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, margin_m: float = 0.0
+) -> np.ndarray:
+    """The window's four corners for every pose, [F, 4, 2] metres in the log CRS.
+
+    ``margin_m`` grows the window on every side (for queries that must see what is just outside it).
+    """
     corners = window.corners_ego()  # [4, 2]
+    corners = corners + margin_m * np.sign(corners)
     c, s = np.cos(yaw_rad)[:, None], np.sin(yaw_rad)[:, None]
     wx = np.asarray(x_m)[:, None] + c * corners[None, :, 0] - s * corners[None, :, 1]
     wy = np.asarray(y_m)[:, None] + s * corners[None, :, 0] + c * corners[None, :, 1]

@@ -126,11 +126,13 @@ def select_frames(timestamps_ns: np.ndarray, rate_hz: float | None) -> tuple[np.
 
 
 def split_from_path(path: Path) -> str | None:
-    """The official split where a log's folder says it (a path component named train, val or test)."""
-    for part in reversed(path.resolve().parts[:-1] if path.is_file() else path.resolve().parts):
-        if part.lower() in SPLIT_NAMES:
-            return part.lower()
-    return None
+    """The official split where the log's parent folder says it (``.../train/<log>``, ``val``, ``test``).
+
+    Only the immediate parent counts: a ``test`` folder further up (``/data/test/runs/<log>``) says
+    nothing about the log.
+    """
+    parent = path.resolve().parent.name.lower()
+    return parent if parent in SPLIT_NAMES else None
 
 
 def check_finite(values: dict[str, np.ndarray], path: Path) -> None:
@@ -189,6 +191,23 @@ def _as_float(values: np.ndarray, name: str, path: Path) -> np.ndarray:
         raise
 
 
+def _as_ns(values: np.ndarray, path: Path) -> np.ndarray:
+    """Integer nanoseconds from a column of ints or numeric strings ("1700000000000000000", "1.7e18")."""
+    arr = np.asarray(values)
+    if arr.dtype.kind in "iu":
+        return arr.astype(np.int64)
+    out = np.empty(arr.shape[0], dtype=np.int64)
+    for row, v in enumerate(arr.tolist()):
+        try:
+            out[row] = int(v)
+        except (TypeError, ValueError):
+            try:
+                out[row] = int(round(float(v)))
+            except (TypeError, ValueError, OverflowError):
+                raise LogError(f"{path}: row {row} has a timestamp_ns that is not a number: {v!r}") from None
+    return out
+
+
 def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
     """Read a GPS log (CSV or Parquet; see the module docstring for its columns) into frames.
 
@@ -212,7 +231,7 @@ def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
     if bad.size:
         raise LogError(f"{path}: row {int(bad[0])} has lat/lon out of range ({lat[bad[0]]}, {lon[bad[0]]})")
     if time_name == "timestamp_ns":
-        ts = np.asarray(table[time_name]).astype(np.int64)
+        ts = _as_ns(table[time_name], path)
     else:
         ts = np.round(t_raw * _TIME_COLUMNS[time_name]).astype(np.int64)
     order = np.argsort(ts, kind="stable")

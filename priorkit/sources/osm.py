@@ -168,7 +168,7 @@ def _read(path: Path) -> OsmRoads:
             split += missing
             if len(counts) == kept_before and skipped == skipped_before:
                 skipped += 1  # a way with no located node at all
-    except RuntimeError as exc:
+    except Exception as exc:  # libosmium's errors (RuntimeError, InvalidLocationError, ...): a bad file
         raise OsmError(
             f"OSM extract {path} cannot be read ({exc}); it may be truncated or not an OSM file: re-download it"
         ) from None

@@ -244,7 +244,7 @@ def parse_tile_source(tiles: str, tile_size_px: int = 512, base_dir: Path | None
             needs_token="{token}" in tiles,
         )
     raise ConfigError(
-        f"[satellite] tiles = {tiles!r} is not a preset ({', '.join(PRESETS)}), an http(s) URL template "
+        f"[satellite] tiles = {redact(tiles)!r} is not a preset ({', '.join(PRESETS)}), an http(s) URL template "
         "with {z}/{x}/{y}, mbtiles:PATH or dir:PATH"
     )
 

@@ -170,3 +170,32 @@ def test_palette_png_decodes_to_the_rgb_raster_with_opencv_and_pillow(frames):
         np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(png.data)).convert("RGB")), rgb)
     aa = encode_sd_raster(frames[0], WINDOW, 1.5, antialias=True)
     np.testing.assert_array_equal(decode_image(aa), draw_sd_raster(frames[0], WINDOW, 1.5, antialias=True))
+
+
+def test_a_road_just_outside_the_window_paints_its_edge(tmp_path):
+    """A road 0.45 m beyond the left edge is not in the vector prior, but its half width is in the raster."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from priorkit import extract, load_config
+    from priorkit.geometry.projection import transverse_mercator_crs
+    from priorkit.shards.summary import find_frame
+
+    lat0, lon0 = 40.44, -80.0
+    crs = transverse_mercator_crs(lat0, lon0)  # the GPS log's own CRS: centred on its (only) fix
+    lon, lat = crs.to_lonlat(np.array([-100.0, 100.0]), np.array([15.45, 15.45]))  # 0.45 m outside: column -2
+    nodes = "".join(f'<node id="{i + 1}" version="1" lat="{float(la)!r}" lon="{float(lo)!r}"/>' for i, (lo, la) in enumerate(zip(lon, lat)))
+    (tmp_path / "road.osm").write_text(
+        '<?xml version="1.0"?><osm version="0.6"><bounds minlat="40.43" minlon="-80.01" maxlat="40.45" maxlon="-79.99"/>'
+        + nodes + '<way id="1" version="1"><nd ref="1"/><nd ref="2"/><tag k="highway" v="tertiary"/></way></osm>'
+    )
+    # Heading 90° (east) at the CRS centre is yaw 0: forward +x east, left +y north.
+    pq.write_table(pa.table({"timestamp_ns": [0], "lat": [lat0], "lon": [lon0], "heading_deg": [90.0]}), tmp_path / "fix.parquet")
+    (tmp_path / "run.toml").write_text('[frames]\nsource = "gps"\nlogs = ["fix.parquet"]\n[sd]\nosm = "road.osm"\n')
+    assert extract(load_config(tmp_path / "run.toml"), tmp_path / "out").ok
+    record, _ = find_frame(tmp_path / "out", 0)
+    assert record.sd.count == 0
+    raster = decode_image(record.sd_raster)
+    cols = np.flatnonzero((raster == SD_PALETTE_RGB[SDClass.TERTIARY]).all(axis=-1).any(axis=0))
+    assert cols.tolist() == [0]  # the 5 px band centred on column -2 reaches column 0 only
+    assert (raster[:, 0] == SD_PALETTE_RGB[SDClass.TERTIARY]).all()

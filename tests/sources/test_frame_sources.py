@@ -57,6 +57,10 @@ def test_split_from_folder(tmp_path):
     dst = tmp_path / "sensor" / "val" / LOG.name
     shutil.copytree(LOG, dst)
     assert read_av2_log(dst).split[0] == "val"
+    # Only the log's own parent folder counts, not a "test" folder further up.
+    deeper = tmp_path / "test" / "runs" / LOG.name
+    shutil.copytree(LOG, deeper)
+    assert read_av2_log(deeper).split[0] is None
 
 
 def _copy_with(tmp_path: Path, table: pa.Table) -> Path:
@@ -137,6 +141,9 @@ def test_bad_gps_logs(tmp_path):
     empty.write_text("timestamp_s,lat,lon,heading_deg\n")
     with pytest.raises(LogError, match="no rows"):
         read_gps_log(empty)
+    floats = tmp_path / "float_ns.csv"
+    floats.write_text("timestamp_ns,lat,lon,heading_deg\n1.7e18,60.1,24.9,0\n1700000000100000000,60.1,24.9,0\n")
+    assert read_gps_log(floats).timestamp_ns.tolist() == [1_700_000_000_000_000_000, 1_700_000_000_100_000_000]
     text = tmp_path / "text.csv"
     text.write_text("timestamp_s,lat,lon,heading_deg\n0,60.1,24.9,0\n0.1,north,24.9,0\n")
     with pytest.raises(LogError, match="row 1 has a lat that is not a number"):

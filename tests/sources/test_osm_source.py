@@ -123,3 +123,11 @@ def test_projection_once_and_index_returns_the_nearby_chunks():
     hits = np.flatnonzero((lo[:, 0] <= 100) & (hi[:, 0] >= -100) & (lo[:, 1] <= 100) & (hi[:, 1] >= -100))
     assert set(hits.tolist()) <= set(segs.tolist())
     assert len(segs) < len(net.seg_start) / 5  # the index does prune
+
+
+def test_a_malformed_coordinate_is_an_osm_error(tmp_path):
+    bad = tmp_path / "bad.osm"
+    bad.write_text('<?xml version="1.0"?><osm version="0.6"><node id="1" version="1" lat="north" lon="1.0"/>'
+                   '<way id="1" version="1"><nd ref="1"/><tag k="highway" v="primary"/></way></osm>')
+    with pytest.raises(OsmError, match="bad.osm"):
+        read_osm_roads(bad)
