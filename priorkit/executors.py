@@ -1,9 +1,10 @@
 """Where shard tasks run: in this process, a pool of forked worker processes, or a Ray cluster.
 
-Local workers are forked after the per-log sources are built, so each inherits the parsed, projected and
-indexed map (copy-on-write) instead of parsing it again. On Ray (extra ``ray``), the shard tasks of a
-whole run form one Ray Data dataset mapped by a pool of stateful workers, each building a log's sources
-once. Results come back as they finish; which shard a frame lands in never depends on the number or kind
+Local workers are forked after the run's OSM extract is parsed and every log's frames are read, so
+each inherits them (copy-on-write) instead of reading them again; the shard tasks of all logs share one
+pool. On Ray (extra ``ray``), the shard tasks of a whole run form one Ray Data dataset mapped by a pool of
+stateful workers. Either way a worker builds a log's sources once and keeps them while that log's shards
+come. Results come back as they finish; which shard a frame lands in never depends on the number or kind
 of workers.
 """
 

@@ -41,6 +41,7 @@ from priorkit.priors.satellite import SatellitePrior
 from priorkit.sources.av2 import AV2_ATTRIBUTION, read_av2_log
 from priorkit.sources.hd_map import load_hd_map
 from priorkit.sources.lanes import lane_frames_for_log
+from priorkit.geometry.projection import LogCRS
 from priorkit.sources.logs import LogFrames, read_gps_log
 from priorkit.sources.nuscenes import read_nuscenes_scenes
 from priorkit.sources.osm import OsmRoads, RoadNetwork, project_roads, read_osm_roads
@@ -150,6 +151,23 @@ def log_bbox_lonlat(frames: LogFrames, window: EgoWindow) -> tuple[float, float,
 # ------------------------------------------------------------------------------------------------ per log
 
 
+_PROJECTED: dict[tuple[int, LogCRS], tuple[OsmRoads, RoadNetwork]] = {}
+
+
+def _projected(roads: OsmRoads, crs: LogCRS) -> RoadNetwork:
+    """``project_roads`` cached per (extract, CRS): the logs of one city share their projected index.
+
+    The entry holds the extract itself, so its id cannot be reused by another while cached.
+    """
+    key = (id(roads), crs)
+    hit = _PROJECTED.get(key)
+    if hit is None or hit[0] is not roads:
+        if len(_PROJECTED) >= 2:
+            _PROJECTED.pop(next(iter(_PROJECTED)))
+        hit = _PROJECTED[key] = (roads, project_roads(roads, crs))
+    return hit[1]
+
+
 def _satellite_zooms(config: RunConfig, frames: LogFrames) -> list[int]:
     """The zooms the satellite prior uses over a log (the design's rule at each frame's latitude)."""
     from priorkit.geometry.tiles import MAX_LAT_DEG
@@ -222,7 +240,7 @@ class LogExtractor:
         offsets = np.zeros(n + 1, dtype=np.int64)
         chunks = np.zeros(0, dtype=np.int64)
         if roads is not None:
-            network = project_roads(roads, frames.crs)
+            network = _projected(roads, frames.crs)
             covered = sd_coverage(roads.bounds_lonlat, window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
             # Grown by half a line width and a pixel: a road just outside the window still paints its edge.
             margin_m = config.sd.line_width_m / 2.0 + window.resolution_m
@@ -384,10 +402,6 @@ class ExtractReport:
         return not self.failures
 
 
-_WORKER: LogExtractor | None = None  # the log a forked worker extracts (set before the pool forks)
-_WORKER_OUT: Path | None = None
-
-
 def _write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, positions: np.ndarray) -> ShardResult:
     frames = extractor.frames
     config = extractor.config
@@ -425,11 +439,6 @@ def _write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, posit
     except Exception as exc:  # never crash the run for one shard
         log.debug("shard %s/%d failed", frames.log_id, shard_index, exc_info=True)
         return ShardResult(frames.log_id, shard_index, error=f"{type(exc).__name__}: {exc}")
-
-
-def _worker_task(task: tuple[int, np.ndarray]) -> ShardResult:
-    assert _WORKER is not None and _WORKER_OUT is not None  # set by extract() before forking
-    return _write_shard(_WORKER, _WORKER_OUT, task[0], task[1])
 
 
 #: Input files larger than this are fingerprinted by size and mtime rather than read through.
@@ -551,7 +560,9 @@ def extract(
     manifest = _prepare_out_dir(out_dir, config, overwrite)
     report = ExtractReport(out_dir=out_dir)
     state = _RunState(manifest, report, out_dir, progress)
-    ray_tasks: list[dict[str, Any]] = []
+    frames_by_log: dict[str, LogFrames] = {}
+    entries: dict[str, str] = {}
+    tasks: list[tuple[str, int, np.ndarray]] = []
     for entry, item in _iter_entries(config):
         if isinstance(item, PriorkitError):
             log.error("%s", item)
@@ -579,38 +590,31 @@ def extract(
             "split": sorted({s for s in frames.split.tolist() if s is not None}),
             "inputs": inputs,
         }
-        tasks = []
         for shard_index, positions in shard_tasks(frames, config.output.frames_per_shard):
             if _done(manifest, out_dir, frames.log_id, shard_index, config.output.format):
                 report.skipped.append(shard_stem(frames.log_id, shard_index))
             else:
-                tasks.append((shard_index, positions))
-        state.total += sum(len(p) for _, p in tasks)
-        if not tasks:
-            continue
-        if executor == "ray":
-            ray_tasks += [
-                {"entry": str(entry), "log_id": frames.log_id, "shard_index": i, "positions": p.tolist()} for i, p in tasks
-            ]
-            continue
-        try:
-            extractor = LogExtractor.for_log(config, frames)
-        except PriorkitError as exc:
-            log.error("log %s: %s", frames.log_id, exc)
-            report.failures.append({"what": f"log {frames.log_id}", "error": str(exc)})
-            continue
-        global _WORKER, _WORKER_OUT
-        _WORKER, _WORKER_OUT = extractor, out_dir
-        try:
-            for result in run_tasks(_worker_task, tasks, workers):
-                state.record(result)
-        finally:
-            _WORKER, _WORKER_OUT = None, None
-    if ray_tasks:
+                tasks.append((frames.log_id, shard_index, positions))
+                frames_by_log[frames.log_id] = frames
+                entries[frames.log_id] = str(entry)
+        state.total = sum(len(p) for _, _, p in tasks)
+    if executor == "ray" and tasks:
         from priorkit.executors import run_on_ray
 
-        for row in run_on_ray(ray_tasks, _RayShardWriter, (config, str(out_dir)), workers, ray_address):
+        rows = [
+            {"entry": entries[log_id], "log_id": log_id, "shard_index": i, "positions": p.tolist()}
+            for log_id, i, p in tasks
+        ]
+        for row in run_on_ray(rows, ShardWriter, (config, str(out_dir)), workers, ray_address):
             state.record(_result_from_row(row))
+    elif tasks:
+        global _WRITER
+        _WRITER = ShardWriter(config, out_dir, frames_by_log)  # forked workers inherit it, frames and all
+        try:
+            for result in run_tasks(_local_task, tasks, workers):
+                state.record(result)
+        finally:
+            _WRITER = None
     manifest.failures = report.failures
     manifest.save(out_dir)
     return report
@@ -642,27 +646,68 @@ class _RunState:
             self.progress(result.frames, self.total)
 
 
-class _RayShardWriter:
-    """A Ray Data worker: builds a log's sources once (per worker), then writes that log's shards."""
+class ShardWriter:
+    """Writes shards of any log: builds a log's sources once and keeps them while its shards come.
 
-    def __init__(self, config: RunConfig, out_dir: str) -> None:
+    The one worker behind both executors. Locally it is created in the driver with every log's frames
+    (forked workers inherit them); on Ray each worker actor creates its own and reads a log's frames
+    from its config entry when it first meets the log. A log whose sources cannot be built fails each of
+    its shards with that error, built once.
+    """
+
+    def __init__(self, config: RunConfig, out_dir: str | Path, frames_by_log: dict[str, LogFrames] | None = None) -> None:
         self.config = config
         self.out_dir = Path(out_dir)
-        self.extractor: LogExtractor | None = None
+        self.frames_by_log = dict(frames_by_log or {})
+        self._log_id: str | None = None
+        self._extractor: LogExtractor | PriorkitError | None = None
 
-    def _extractor(self, entry: str, log_id: str) -> LogExtractor:
-        if self.extractor is None or self.extractor.frames.log_id != log_id:
-            frames = next(f for f in read_log_frames(self.config, Path(entry)) if f.log_id == log_id)
-            self.extractor = LogExtractor.for_log(self.config, frames)
-        return self.extractor
+    def _frames(self, log_id: str, entry: str | None) -> LogFrames:
+        if log_id not in self.frames_by_log:
+            if entry is None:
+                raise ShardError(f"log {log_id}: its frames are not known to this worker")
+            found = {f.log_id: f for f in read_log_frames(self.config, Path(entry))}
+            if log_id not in found:
+                raise ShardError(f"log {log_id} is no longer in {entry}; rerun extract")
+            self.frames_by_log = found  # one entry's logs at a time
+        return self.frames_by_log[log_id]
+
+    def _extractor_for(self, log_id: str, entry: str | None) -> LogExtractor:
+        if self._log_id != log_id:
+            self._log_id = log_id
+            try:
+                self._extractor = LogExtractor.for_log(self.config, self._frames(log_id, entry))
+            except PriorkitError as exc:
+                self._extractor = exc
+        if isinstance(self._extractor, PriorkitError):
+            raise self._extractor
+        assert self._extractor is not None
+        return self._extractor
+
+    def write(self, log_id: str, shard_index: int, positions: np.ndarray, entry: str | None = None) -> ShardResult:
+        """Write one shard; never raises (the error is in the result)."""
+        try:
+            extractor = self._extractor_for(log_id, entry)
+        except PriorkitError as exc:
+            return ShardResult(log_id, shard_index, error=str(exc))
+        except Exception as exc:  # reported by the driver, never lost
+            log.debug("log %s: building its sources failed", log_id, exc_info=True)
+            return ShardResult(log_id, shard_index, error=f"{type(exc).__name__}: {exc}")
+        return _write_shard(extractor, self.out_dir, shard_index, np.asarray(positions, dtype=np.int64))
 
     def __call__(self, row: dict[str, Any]) -> dict[str, Any]:
-        try:
-            extractor = self._extractor(row["entry"], row["log_id"])
-            result = _write_shard(extractor, self.out_dir, int(row["shard_index"]), np.asarray(row["positions"], np.int64))
-        except Exception as exc:  # reported by the driver, never lost
-            result = ShardResult(row["log_id"], int(row["shard_index"]), error=f"{type(exc).__name__}: {exc}")
+        """The Ray Data map function: a task row in, a JSON result row out."""
+        result = self.write(row["log_id"], int(row["shard_index"]), row["positions"], row["entry"])
         return {"result": json.dumps(_result_to_json(result))}
+
+
+_WRITER: ShardWriter | None = None  # the driver's writer, inherited by forked local workers
+
+
+def _local_task(task: tuple[str, int, np.ndarray]) -> ShardResult:
+    if _WRITER is None:  # pragma: no cover - extract() sets it before any task runs
+        raise RuntimeError("no shard writer: tasks run only inside extract()")
+    return _WRITER.write(*task)
 
 
 def _result_to_json(result: ShardResult) -> dict[str, Any]:
