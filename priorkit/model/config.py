@@ -10,13 +10,15 @@ Two frozen dataclasses:
 - :class:`UMPEConfig` holds every hyper-parameter (C = 256, heads, layers, P = 11, classes, epsilon,
   SE(2) bounds, regulariser weights, ...). ``UMPEConfig.small()`` gives a fast configuration for tests.
 
-No other priorkit module is imported here: the model builds its inputs only from the batch dict.
+The model builds its inputs only from the batch dict; the canvas comes from priorkit's one ``EgoWindow``.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+
+from priorkit.config import EgoWindow
 
 #: SD classes, in the order of the UMPE release (DESIGN.md "SD classes").
 SD_CLASSES: tuple[str, ...] = (
@@ -105,8 +107,14 @@ class BevGrid:
         )
 
 
-#: The priorkit canvas (DESIGN.md): ego frame, 200 x 100 at 0.3 m/px, forward up, left left.
-PRIORKIT_CANVAS = BevGrid()
+    @classmethod
+    def from_window(cls, window: EgoWindow) -> "BevGrid":
+        """The canvas of a priorkit :class:`~priorkit.config.EgoWindow`: forward up, left left, ego centred."""
+        return cls(height=window.height_px, width=window.width_px, resolution_m=window.resolution_m)
+
+
+#: The priorkit canvas of the default window (DESIGN.md): 200 x 100 at 0.3 m/px, forward up, left left.
+PRIORKIT_CANVAS = BevGrid.from_window(EgoWindow())
 
 
 @dataclass(frozen=True)
@@ -218,7 +226,7 @@ class UMPEConfig:
     @classmethod
     def small(cls, channels: int = 32, height: int = 20, width: int = 10, **overrides: object) -> "UMPEConfig":
         """A small, fast configuration for tests: C = 32, a 20 x 10 grid at 3 m/px covering the canvas."""
-        res = 60.0 / height
+        res = EgoWindow().length_m / height
         grid = BevGrid(height=height, width=width, resolution_m=res)
         base: dict[str, object] = dict(channels=channels, grid=grid, heads=4, encoder_layers=2, dropout=0.0)
         base.update(overrides)
