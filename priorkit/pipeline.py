@@ -40,7 +40,7 @@ from priorkit.priors.hd_vector import HdPrior
 from priorkit.priors.satellite import SatellitePrior
 from priorkit.sources.av2 import AV2_ATTRIBUTION, read_av2_log
 from priorkit.sources.hd_map import load_hd_map
-from priorkit.sources.lanes import lane_frames_for_log
+from priorkit.sources.lanes import lane_frames_jointly, lane_maps_for_log
 from priorkit.geometry.projection import LogCRS
 from priorkit.sources.logs import LogFrames, read_gps_log
 from priorkit.sources.nuscenes import read_nuscenes_scenes
@@ -95,11 +95,40 @@ def read_log_frames(config: RunConfig, path: Path) -> list[LogFrames]:
         corrections = config.hd.corrections if config.hd is not None else {}
         return read_nuscenes_scenes(path, version=frames.nuscenes_version, rate_hz=rate, corrections=corrections)
     if frames.source == "lanes":
-        sets = lane_frames_for_log(path, frames, config.window, config.hd)
-        for lanes, report in sets:
-            log.info("lane frames of %s: %s", lanes.log_id, report)
-        return [f for f, _ in sets]
+        result = _lane_sets(config).get(str(path))
+        if result is None:
+            raise ConfigError(f"{path} is not in [frames] logs")
+        if isinstance(result, PriorkitError):
+            raise result
+        return [f for f, _ in result]
     raise ConfigError(f"[frames] source = {frames.source!r} is not available")
+
+
+_LANE_SETS: dict[tuple[str, str], dict[str, Any]] = {}
+
+
+def _lane_sets(config: RunConfig) -> dict[str, Any]:
+    """Lane frames of every entry of a ``lanes`` run, area-split jointly per CRS (cached per process).
+
+    Returns ``{entry: [(LogFrames, split report), ...] or the PriorkitError reading it}``.
+    """
+    key = (str(config.path), config.config_hash())
+    if key not in _LANE_SETS:
+        maps_of: dict[str, Any] = {}
+        for path in log_paths(config):
+            try:
+                maps_of[str(path)] = lane_maps_for_log(path, config.frames, config.hd)
+            except PriorkitError as exc:
+                maps_of[str(path)] = exc
+        good = [(p, m) for p, ms in maps_of.items() if not isinstance(ms, PriorkitError) for m in ms]
+        sets = lane_frames_jointly([m for _, m in good], config.frames, config.window)
+        result: dict[str, Any] = {p: v for p, v in maps_of.items() if isinstance(v, PriorkitError)}
+        for (p, _), item in zip(good, sets):
+            log.info("lane frames of %s: %s", item[0].log_id, item[1])
+            result.setdefault(p, []).append(item)
+        _LANE_SETS.clear()
+        _LANE_SETS[key] = result
+    return _LANE_SETS[key]
 
 
 def iter_log_frames(config: RunConfig) -> Iterator[LogFrames | PriorkitError]:
@@ -746,11 +775,9 @@ def plan(config: RunConfig) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     split_reports: dict[str, dict[str, Any]] = {}
     if config.frames.source == "lanes":
-        for path in log_paths(config):
-            try:
-                split_reports.update({f.log_id: r for f, r in lane_frames_for_log(path, config.frames, config.window, config.hd)})
-            except PriorkitError:
-                pass  # the same error is reported below, by iter_log_frames
+        for result in _lane_sets(config).values():
+            if not isinstance(result, PriorkitError):
+                split_reports.update({f.log_id: r for f, r in result})
     for item in iter_log_frames(config):
         if isinstance(item, PriorkitError):
             out.append({"error": str(item)})

@@ -218,3 +218,32 @@ corrections = {{ boston-seaport = [0.0, 0.0, 0.0] }}
     typo = runner.invoke(app, ["extract", str(bad), "--out", str(tmp_path / "out2")])
     assert typo.exit_code == 1 and "unknown nuScenes location 'boston'" in typo.output
     assert "boston-seaport, singapore-hollandvillage" in typo.output.replace("\n", "")
+
+
+def test_overlapping_maps_share_one_area_split(tmp_path):
+    """Two logs of one place: a place is val in both or train in both, never val in one and train in the other."""
+    import shutil
+
+    for name in ("log-a", "log-b"):
+        shutil.copytree(LOG, tmp_path / name)
+    cfg = tmp_path / "lanes.toml"
+    cfg.write_text(
+        f"""
+[frames]
+source = "lanes"
+logs = ["log-a", "log-b"]
+lane_spacing_m = 2.0
+[hd]
+"""
+    )
+    plan = [json.loads(line) for line in runner.invoke(app, ["plan", str(cfg), "--json"]).stdout.strip().splitlines()]
+    assert [p["log_id"] for p in plan] == ["log-a-lanes", "log-b-lanes"]
+    assert all(p["area_split"]["split_over_maps"] == 2 for p in plan)
+    assert runner.invoke(app, ["extract", str(cfg), "--out", str(tmp_path / "out")]).exit_code == 0
+    rows = _rows(tmp_path / "out")
+    by_log: dict[str, dict[tuple[float, float], str]] = {}
+    for r in rows:
+        by_log.setdefault(r["log_id"], {})[(round(r["ego_x"], 2), round(r["ego_y"], 2))] = r["split"]
+    a, b = by_log["log-a-lanes"], by_log["log-b-lanes"]
+    assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
+    assert {"train", "val"} <= set(a.values())

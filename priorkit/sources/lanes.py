@@ -26,7 +26,15 @@ from priorkit.sources.hd_map import HdMap, load_hd_map
 from priorkit.sources.logs import LogFrames
 from priorkit.splits import AreaSplit, area_split
 
-__all__ = ["lane_frames", "sample_lane_frames", "sample_lane_poses", "lane_frames_for_log", "LANE_FRAME_PERIOD_NS"]
+__all__ = [
+    "lane_frames",
+    "sample_lane_frames",
+    "sample_lane_poses",
+    "lane_frames_for_log",
+    "lane_maps_for_log",
+    "lane_frames_jointly",
+    "LANE_FRAME_PERIOD_NS",
+]
 
 #: Synthetic time step between lane frames (they have no recorded time).
 LANE_FRAME_PERIOD_NS = 100_000_000
@@ -103,20 +111,30 @@ def sample_lane_frames(
     split is made.
     """
     x, y, yaw, _lane = sample_lane_poses(hd_map, spacing_m)
+    split = _split_for(x, y, official_split, split_tile_m, split_val_fraction, split_seed, window)
+    return _lane_log_frames(hd_map, x, y, yaw, split, log_id, drop_buffer), split
+
+
+def _split_for(
+    x: np.ndarray, y: np.ndarray, official_split: str | None, tile_m: float, val_fraction: float, seed: int,
+    window: EgoWindow,
+) -> AreaSplit:
     if official_split is not None:
         labels = np.full(x.shape[0], official_split, dtype=object)
-        split = AreaSplit(labels=labels, keep=np.ones(x.shape[0], bool), tile_m=float(split_tile_m),
-                          val_fraction=float("nan"), seed=int(split_seed), buffer_m=0.0)
-    else:
-        split = area_split(
-            x, y, tile_m=split_tile_m, val_fraction=split_val_fraction, seed=split_seed, buffer_m=window.half_diagonal_m
-        )
+        return AreaSplit(labels=labels, keep=np.ones(x.shape[0], bool), tile_m=float(tile_m),
+                         val_fraction=float("nan"), seed=int(seed), buffer_m=0.0)
+    return area_split(x, y, tile_m=tile_m, val_fraction=val_fraction, seed=seed, buffer_m=window.half_diagonal_m)
+
+
+def _lane_log_frames(
+    hd_map: HdMap, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, split: AreaSplit, log_id: str | None, drop_buffer: bool
+) -> LogFrames:
     keep = split.keep if drop_buffer else np.ones(x.shape[0], dtype=bool)
     x, y, yaw = x[keep], y[keep], yaw[keep]
     n = int(x.shape[0])
     frame_index = np.arange(n, dtype=np.int64)
     lon, lat = hd_map.crs.to_lonlat(x, y) if n else (np.zeros(0), np.zeros(0))
-    frames = LogFrames(
+    return LogFrames(
         log_id=log_id or f"{hd_map.log_id or hd_map.name}-lanes",
         source_path=hd_map.source_path,
         crs=hd_map.crs,
@@ -131,7 +149,6 @@ def sample_lane_frames(
         frame_source="lanes",
         map_path=hd_map.source_path,
     )
-    return frames, split
 
 
 def lane_frames(
@@ -173,6 +190,15 @@ def lane_frames_for_log(
     Raises:
         LogError: the path is neither an Argoverse 2 log nor a nuScenes dataroot, or it has no HD map.
     """
+    return lane_frames_jointly(lane_maps_for_log(path, frames_cfg, hd_cfg), frames_cfg, window)
+
+
+def lane_maps_for_log(path: str | Path, frames_cfg: FramesConfig, hd_cfg: HdConfig | None = None) -> list[HdMap]:
+    """The HD maps that ``[frames] source = "lanes"`` samples for one entry of ``[frames] logs``.
+
+    Raises:
+        LogError: the path is neither an Argoverse 2 log nor a nuScenes dataroot, or it has no HD map.
+    """
     path = Path(path)
     maps: list[HdMap] = []
     if (path / frames_cfg.nuscenes_version / "scene.json").is_file():
@@ -199,15 +225,37 @@ def lane_frames_for_log(
             f"{path}: [frames] source = \"lanes\" needs an HD map: an Argoverse 2 log with map/log_map_archive_*.json "
             f"or a nuScenes dataroot with {frames_cfg.nuscenes_version}/ and maps/expansion/"
         )
-    out = []
-    for hd in maps:
-        frames, split = sample_lane_frames(
-            hd,
-            frames_cfg.lane_spacing_m,
-            window=window,
-            split_tile_m=frames_cfg.split_tile_m,
-            split_val_fraction=frames_cfg.split_val_fraction,
-            split_seed=frames_cfg.split_seed,
-        )
-        out.append((frames, split.report()))
-    return out
+    return maps
+
+
+def lane_frames_jointly(
+    maps: list[HdMap], frames_cfg: FramesConfig, window: EgoWindow = EgoWindow()
+) -> list[tuple[LogFrames, dict[str, Any]]]:
+    """Lane frames of several maps with ONE area split per CRS over all of them.
+
+    Maps of one city (several Argoverse 2 logs of PIT, say) overlap: split separately, one place could be
+    val in one map and train in another. Split together, a place has one label, and the buffer holds
+    between every train and every val frame of the run in that CRS. Returns (frames, split report) per map.
+    """
+    samples = [sample_lane_poses(hd, frames_cfg.lane_spacing_m)[:3] for hd in maps]
+    out: list[tuple[LogFrames, dict[str, Any]] | None] = [None] * len(maps)
+    by_crs: dict[Any, list[int]] = {}
+    for k, hd in enumerate(maps):
+        by_crs.setdefault(hd.crs, []).append(k)
+    for members in by_crs.values():
+        x = np.concatenate([samples[k][0] for k in members])
+        y = np.concatenate([samples[k][1] for k in members])
+        split = _split_for(x, y, None, frames_cfg.split_tile_m, frames_cfg.split_val_fraction, frames_cfg.split_seed, window)
+        start = 0
+        for k in members:
+            n = samples[k][0].shape[0]
+            part = AreaSplit(
+                labels=split.labels[start : start + n], keep=split.keep[start : start + n], tile_m=split.tile_m,
+                val_fraction=split.val_fraction, seed=split.seed, buffer_m=split.buffer_m,
+            )
+            frames = _lane_log_frames(maps[k], *samples[k], part, None, True)
+            report = part.report()
+            report["split_over_maps"] = len(members)
+            out[k] = (frames, report)
+            start += n
+    return [o for o in out if o is not None]
