@@ -74,10 +74,6 @@ class LogFrames:
             lat_deg=float(self.lat_deg[i]),
         )
 
-    def bbox_m(self) -> tuple[float, float, float, float]:
-        """(min_x, min_y, max_x, max_y) of the ego positions, log CRS metres."""
-        return (float(self.x_m.min()), float(self.y_m.min()), float(self.x_m.max()), float(self.y_m.max()))
-
     def subset(self, positions: np.ndarray) -> "LogFrames":
         """The frames at the given positions (a new LogFrames)."""
         arrays = {
