@@ -110,6 +110,8 @@ def extract(
     if format:
         formats = tuple(f.strip() for item in format for f in item.split(",") if f.strip())
         cfg = cfg.replace(output=OutputConfig(format=formats, frames_per_shard=cfg.output.frames_per_shard))
+    if workers < 0:
+        _fail(f"--workers must be 0 (one per core) or a positive number, got {workers}")
     n_workers = default_workers() if workers == 0 else workers
     start = time.perf_counter()
     with _progress(quiet, "extract") as bar:
@@ -126,7 +128,7 @@ def extract(
             progress=on_progress,
         )
     elapsed = time.perf_counter() - start
-    if not quiet:
+    if not quiet and (report.written or report.skipped or not report.failures):
         out.print(
             f"wrote {len(report.written)} shard file(s), {report.frames_written} frames in {elapsed:.2f} s; "
             f"skipped {len(report.skipped)} finished shard(s); manifest: {out_dir / 'manifest.json'}",
@@ -155,7 +157,7 @@ def plan(config: Path = CONFIG, verbose: int = VERBOSE, quiet: bool = QUIET,
         return
     for e in entries:
         if "error" in e:
-            err.print(f"[red]log error:[/] {escape(e['error'])}", highlight=False)
+            err.print(f"[red]log error:[/] {escape(e['error'])}", highlight=False, soft_wrap=True)
             continue
         table = Table(title=f"log {e['log_id']}", show_header=False)
         for key, value in e.items():

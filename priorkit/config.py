@@ -498,6 +498,9 @@ def _build(cls: type, table: dict[str, Any], section: str, where: str, base: Pat
         return cls(**kwargs)
     except TypeError as exc:
         raise ConfigError(f"{where}: [{section}]: {exc}") from None
+    except ConfigError as exc:
+        message = str(exc)
+        raise ConfigError(message if message.startswith(where) else f"{where}: {message}") from None
 
 
 def _coerce(value: Any, hint: Any, key: str, where: str, base: Path) -> Any:

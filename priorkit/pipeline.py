@@ -271,6 +271,12 @@ class LogExtractor:
         if roads is not None:
             network = _projected(roads, frames.crs)
             covered = sd_coverage(roads.bounds_lonlat, window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
+            if not covered.any():
+                log.warning(
+                    "log %s: none of its %d frames lies inside the OSM extract %s (bounds %s); its SD priors are "
+                    "absent. Check the extract, and that the log's lat/lon are not swapped",
+                    frames.log_id, n, roads.path.name, [round(b, 5) for b in roads.bounds_lonlat],
+                )
             # Grown by half a line width and a pixel: a road just outside the window still paints its edge.
             margin_m = config.sd.line_width_m / 2.0 + window.resolution_m
             corners = window_corners_world(window, frames.x_m, frames.y_m, frames.yaw_rad, margin_m=margin_m)
@@ -505,6 +511,8 @@ def _log_inputs(frames: LogFrames) -> dict[str, str]:
 
 
 def _prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manifest:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"--out {out_dir} is a file; pass a folder (it is created if missing)")
     out_dir.mkdir(parents=True, exist_ok=True)
     fresh = Manifest(
         config_hash=config.config_hash(),
@@ -594,7 +602,7 @@ def extract(
     tasks: list[tuple[str, int, np.ndarray]] = []
     for entry, item in _iter_entries(config):
         if isinstance(item, PriorkitError):
-            log.error("%s", item)
+            log.info("%s", item)  # reported once, by the caller, from report.failures
             report.failures.append({"what": "log", "error": str(item)})
             continue
         frames = item
@@ -662,7 +670,7 @@ class _RunState:
     def record(self, result: ShardResult) -> None:
         name = shard_stem(result.log_id, result.shard_index)
         if result.error is not None:
-            log.error("shard %s: %s", name, result.error)
+            log.info("shard %s: %s", name, result.error)
             self.report.failures.append({"what": f"shard {name}", "error": result.error})
         else:
             for entry in result.entries:
@@ -939,7 +947,11 @@ def align(config: RunConfig) -> list[dict[str, Any]]:
         try:
             hd_map = load_hd_map(frames, config.hd)
             if hd_map is None:
-                results.append({"log_id": frames.log_id, "error": "no HD map for this log"})
+                results.append({
+                    "log_id": frames.log_id,
+                    "error": "no HD map for this log; align compares OSM with a dataset's own map "
+                    "(Argoverse 2 or nuScenes logs)",
+                })
                 continue
             roads, reason = _osm_for_log(config, frames)
             if roads is None:

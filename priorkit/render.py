@@ -1,9 +1,10 @@
 """A picture of one frame, for people: ``priorkit render``.
 
 Panels side by side, each the window's canvas (forward up, left left, ego at the centre) scaled up:
-the SD raster with the SD polylines over it; the HD prior and the ground truth, each class in its own
-colour; the satellite image where present. Every panel has the ego marker, a 10 m scale bar and a
-legend; an absent prior shows its reason. Pure: returns an RGB array.
+the SD raster (its stored colours) with the resampled SD polylines over it; the HD prior and the ground
+truth, each class in its own colour; the satellite image where present. Every panel has the ego marker
+and a 10 m scale bar; a legend strip runs below the panels; an absent prior shows its reason. Pure:
+returns an RGB array.
 """
 
 from __future__ import annotations
@@ -54,11 +55,25 @@ def _decorate(panel: np.ndarray, window: EgoWindow, scale: int, title: str) -> N
     cv2.putText(panel, "fwd", (w // 2 - 12, 34), _FONT, 0.4, _WHITE, 1, cv2.LINE_AA)
 
 
-def _legend(panel: np.ndarray, items: list[tuple[str, tuple[int, int, int]]], top: int = 44) -> None:
-    for k, (name, colour) in enumerate(items):
-        y = top + 16 * k
-        cv2.rectangle(panel, (8, y - 9), (20, y + 1), colour, -1)
-        cv2.putText(panel, name, (26, y), _FONT, 0.4, _WHITE, 1, cv2.LINE_AA)
+def _legend_strip(width: int, items: list[tuple[str, tuple[int, int, int]]]) -> np.ndarray:
+    """A strip below the panels: a swatch and a name per item, wrapped into rows (never over the data)."""
+    rows: list[list[tuple[str, tuple[int, int, int]]]] = [[]]
+    x = 8
+    for name, colour in items:
+        item_w = 22 + 8 * len(name) + 14
+        if x + item_w > width and rows[-1]:
+            rows.append([])
+            x = 8
+        rows[-1].append((name, colour))
+        x += item_w
+    strip = np.zeros((10 + 18 * len(rows), width, 3), np.uint8)
+    for r, row in enumerate(rows):
+        x, y = 8, 18 + 18 * r
+        for name, colour in row:
+            cv2.rectangle(strip, (x, y - 10), (x + 14, y + 1), colour, -1)
+            cv2.putText(strip, name, (x + 20, y), _FONT, 0.42, _WHITE, 1, cv2.LINE_AA)
+            x += 22 + 8 * len(name) + 14
+    return strip
 
 
 def _absent(panel: np.ndarray, reason: str) -> None:
@@ -78,18 +93,16 @@ def _draw_polylines(panel: np.ndarray, window: EgoWindow, scale: int, lines: lis
 def _sd_panel(record: FrameRecord, window: EgoWindow, scale: int) -> np.ndarray:
     h, w = window.height_px * scale, window.width_px * scale
     if isinstance(record.sd_raster, EncodedImage):
-        base = cv2.resize(decode_image(record.sd_raster), (w, h), interpolation=cv2.INTER_NEAREST)
-        panel = (base.astype(np.float32) * 0.6).astype(np.uint8)
+        panel = cv2.resize(decode_image(record.sd_raster), (w, h), interpolation=cv2.INTER_NEAREST)
     else:
         panel = np.zeros((h, w, 3), np.uint8)
     if isinstance(record.sd, VectorPrior):
-        _draw_polylines(panel, window, scale, list(record.sd.points), [_WHITE] * record.sd.count, 1)
+        _draw_polylines(panel, window, scale, list(record.sd.points), [(0, 0, 0)] * record.sd.count, 1)
         title = f"SD: {record.sd.count} polylines"
     else:
         _absent(panel, record.sd.reason)
         title = "SD"
-    _decorate(panel, window, scale, title)
-    _legend(panel, list(zip(SD_CLASS_NAMES, SD_PALETTE_RGB)))
+    _decorate(panel, window, scale, title + " (black: resampled)")
     return panel
 
 
@@ -107,8 +120,7 @@ def _hd_panel(record: FrameRecord, window: EgoWindow, scale: int) -> np.ndarray:
         parts.append(f"HD {record.hd.count}")
     if not parts:
         _absent(panel, record.hd.reason if isinstance(record.hd, Absent) else "no HD prior")
-    _decorate(panel, window, scale, "HD prior (white) / GT: " + ", ".join(parts) if parts else "HD / GT")
-    _legend(panel, [(f"gt {n}", c) for n, c in zip(ELEMENT_CLASS_NAMES, ELEMENT_PALETTE_RGB)] + [("hd prior", _WHITE)])
+    _decorate(panel, window, scale, ", ".join(parts) if parts else "HD / GT")
     return panel
 
 
@@ -129,9 +141,16 @@ def render_frame(record: FrameRecord, window: EgoWindow, scale: int = 3) -> np.n
     gap = np.full((panels[0].shape[0], 4, 3), 90, np.uint8)
     body = np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
     header = np.zeros((26, body.shape[1], 3), np.uint8)
+    split = record.split if record.split is not None else "-"
     cv2.putText(
         header,
-        f"{record.log_id}  frame {record.frame_index}  ({record.frame_source}, split {record.split})",
+        f"{record.log_id}  frame {record.frame_index}  ({record.frame_source}, split {split})",
         (6, 18), _FONT, 0.5, _WHITE, 1, cv2.LINE_AA,
     )
-    return np.concatenate([header, body], axis=0)
+    legend = _legend_strip(
+        body.shape[1],
+        [(f"SD {n}", c) for n, c in zip(SD_CLASS_NAMES, SD_PALETTE_RGB)]
+        + [(f"GT {n}", c) for n, c in zip(ELEMENT_CLASS_NAMES, ELEMENT_PALETTE_RGB)]
+        + [("HD prior", _WHITE)],
+    )
+    return np.concatenate([header, body, legend], axis=0)

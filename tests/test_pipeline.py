@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import signal
 import subprocess
@@ -272,3 +273,36 @@ def test_overwrite_repairs_a_corrupt_manifest(tmp_path):
         extract(cfg, tmp_path)
     report = extract(cfg, tmp_path, overwrite=True)
     assert report.ok and len(load_manifest(tmp_path).shards) == 2
+
+
+def test_the_demo_drive_as_a_gps_log_gives_the_same_sd_priors(tmp_path):
+    """Independent paths to one answer: the AV2 city frame (UTM, quaternion yaw) and the GPS log of the
+    same poses (transverse Mercator at the first fix, compass heading with the meridian convergence).
+
+    The two CRSs differ by the meridian convergence (0.65° here: the yaws differ by it, and so do the
+    roads, so the ego-frame geometry agrees) and by UTM's scale factor (0.9997: 1 cm at 30 m, which moves
+    where a road grazing the window's edge is cut). So: every resampled point away from the window's edge
+    lies within 5 cm of a polyline of the other path, both ways.
+    """
+    extract(load_config(DEMO), tmp_path / "av2")
+    extract(load_config(ROOT / "examples/pittsburgh/gps.toml"), tmp_path / "gps")
+    av2, _ = _read_all(tmp_path / "av2")
+    gps, _ = _read_all(tmp_path / "gps")
+    checked = 0
+    for a, g in zip(av2.to_pylist(), gps.to_pylist()):
+        assert a["frame_index"] == g["frame_index"]
+        assert g["lat"] == pytest.approx(a["lat"], abs=1e-7) and g["lon"] == pytest.approx(a["lon"], abs=1e-7)
+        gamma = 0.01138  # UTM 17N's convergence at the drive, radians
+        assert math.remainder(a["yaw"] - g["yaw"] - gamma, 2 * math.pi) == pytest.approx(0.0, abs=2e-4)
+        lines = {}
+        for name, row in (("av2", a), ("gps", g)):
+            pts = np.asarray(row["sd_points"], np.float64).reshape(-1, 11, 2)
+            lines[name] = (pts, shapely.multilinestrings(list(pts)) if len(pts) else None)
+        for this, other in (("av2", "gps"), ("gps", "av2")):
+            pts = lines[this][0].reshape(-1, 2)
+            inner = pts[(np.abs(pts[:, 0]) < 29.9) & (np.abs(pts[:, 1]) < 14.9)]
+            if len(inner):
+                d = shapely.distance(shapely.points(inner), lines[other][1])
+                assert d.max() < 0.05, (row["frame_index"], this, d.max())
+                checked += len(inner)
+    assert checked > 5000

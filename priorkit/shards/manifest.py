@@ -116,8 +116,14 @@ def load_manifest(path: Path) -> Manifest:
     path = Path(path)
     if path.is_dir():
         path = path / MANIFEST_NAME
+    elif path.exists() and path.name != MANIFEST_NAME:
+        raise ShardError(f"{path} is a file, not an output folder; pass the --out folder of `priorkit extract`")
+    elif not path.exists() and path.name != MANIFEST_NAME:
+        raise ShardError(f"{path} does not exist; pass the --out folder of `priorkit extract`")
     if not path.exists():
-        raise ShardError(f"{path} does not exist; is {path.parent} a priorkit output folder (`priorkit extract --out`)?")
+        raise ShardError(
+            f"{path} does not exist; is {path.parent} a priorkit output folder (the --out of `priorkit extract`)?"
+        )
     try:
         return Manifest.from_json(json.loads(path.read_text(encoding="utf-8")))
     except (json.JSONDecodeError, KeyError, TypeError) as exc:

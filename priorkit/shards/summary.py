@@ -70,7 +70,7 @@ def summarize(out_dir: str | Path) -> dict[str, Any]:
         metadata = metadata or md
         crs[md["log_id"]] = md["crs"]
         logs.update(table.column("log_id").to_pylist())
-        splits.update(str(s) for s in table.column("split").to_pylist())
+        splits.update("none" if s is None else str(s) for s in table.column("split").to_pylist())
         sources.update(table.column("frame_source").to_pylist())
         present = table.column("present")
         reasons = table.column("absent_reason")
@@ -115,6 +115,11 @@ def summarize(out_dir: str | Path) -> dict[str, Any]:
     }
 
 
+def _ranges(manifest: Any, log_id: str | None) -> str:
+    spans = sorted({(e.first_frame_index, e.last_frame_index) for e in manifest.shards.values() if e.log_id == log_id})
+    return ", ".join(f"{a}..{b}" for a, b in spans[:8]) + (" ..." if len(spans) > 8 else "") if spans else "none"
+
+
 def find_frame(out_dir: str | Path, frame_index: int, log_id: str | None = None) -> tuple[FrameRecord, dict[str, Any]]:
     """The record (and shard metadata) of one frame, by ``frame_index`` within its log.
 
@@ -131,6 +136,10 @@ def find_frame(out_dir: str | Path, frame_index: int, log_id: str | None = None)
                 + (" ..." if len(log_ids) > 10 else "")
             )
         log_id = log_ids[0] if log_ids else None
+    elif log_id not in log_ids:
+        raise ShardError(
+            f"{out_dir} holds no log {log_id!r}; its logs: {', '.join(log_ids[:10])}" + (" ..." if len(log_ids) > 10 else "")
+        )
     for path in _shards(out_dir):
         entry = manifest.shards[path.name]
         if entry.log_id != log_id or not entry.first_frame_index <= frame_index <= entry.last_frame_index:
@@ -140,4 +149,4 @@ def find_frame(out_dir: str | Path, frame_index: int, log_id: str | None = None)
         if rows.num_rows:
             enc = (md.get("sources", {}).get("satellite", {}) or {}).get("encoding")
             return table_to_records(rows, enc)[0], md
-    raise ShardError(f"{out_dir}: log {log_id} has no frame {frame_index}; `priorkit inspect {out_dir}` lists the frames")
+    raise ShardError(f"{out_dir}: log {log_id} has no frame {frame_index}; its shards hold frames {_ranges(manifest, log_id)}")

@@ -131,6 +131,11 @@ def split_from_path(path: Path) -> str | None:
     return parent if parent in SPLIT_NAMES else None
 
 
+def _row(path: Path, row: int) -> str:
+    """How a user finds data row ``row`` (0-based): in a CSV also its line number (the header is line 1)."""
+    return f"row {row} (line {row + 2})" if path.suffix.lower() == ".csv" else f"row {row}"
+
+
 def check_finite(values: dict[str, np.ndarray], path: Path) -> None:
     """Raise a :class:`LogError` naming the file, column and row of the first non-finite value."""
     for name, arr in values.items():
@@ -138,7 +143,7 @@ def check_finite(values: dict[str, np.ndarray], path: Path) -> None:
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
             raise LogError(
-                f"{path}: row {row} has a non-finite {name} ({arr[row]!r}); "
+                f"{path}: {_row(path, row)} has a non-finite {name} ({arr[row]!r}); "
                 f"{int(bad.sum())} row(s) in all. Remove or repair those rows and rerun"
             )
 
@@ -183,7 +188,7 @@ def _as_float(values: np.ndarray, name: str, path: Path) -> np.ndarray:
             try:
                 float(v)
             except (TypeError, ValueError):
-                raise LogError(f"{path}: row {row} has a {name} that is not a number: {v!r}") from None
+                raise LogError(f"{path}: {_row(path, row)} has a {name} that is not a number: {v!r}") from None
         raise
 
 
@@ -200,7 +205,7 @@ def _as_ns(values: np.ndarray, path: Path) -> np.ndarray:
             try:
                 out[row] = int(round(float(v)))
             except (TypeError, ValueError, OverflowError):
-                raise LogError(f"{path}: row {row} has a timestamp_ns that is not a number: {v!r}") from None
+                raise LogError(f"{path}: {_row(path, row)} has a timestamp_ns that is not a number: {v!r}") from None
     return out
 
 
@@ -215,7 +220,10 @@ def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
     table = _read_table(path)
     time_name = next((n for n in _TIME_COLUMNS if n in table), None)
     if time_name is None:
-        raise LogError(f"GPS log {path} has no time column (timestamp_ns, timestamp_s or timestamp)")
+        raise LogError(
+            f"GPS log {path} has no time column (timestamp_ns, timestamp_s or timestamp; found "
+            f"{', '.join(repr(c) for c in table) or 'none'}); a CSV must be comma-separated with a header row"
+        )
     lat = _as_float(_column(table, _ALIASES["lat"], path, "latitude"), "lat", path)
     lon = _as_float(_column(table, _ALIASES["lon"], path, "longitude"), "lon", path)
     heading = _as_float(_column(table, _ALIASES["heading"], path, "heading"), "heading", path)
@@ -225,7 +233,7 @@ def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
     check_finite({time_name: t_raw, "lat": lat, "lon": lon, "heading": heading}, path)
     bad = np.flatnonzero((np.abs(lat) > 90) | (np.abs(lon) > 180))
     if bad.size:
-        raise LogError(f"{path}: row {int(bad[0])} has lat/lon out of range ({lat[bad[0]]}, {lon[bad[0]]})")
+        raise LogError(f"{path}: {_row(path, int(bad[0]))} has lat/lon out of range ({lat[bad[0]]}, {lon[bad[0]]})")
     if time_name == "timestamp_ns":
         ts = _as_ns(table[time_name], path)
     else:

@@ -146,5 +146,5 @@ def test_bad_gps_logs(tmp_path):
     assert read_gps_log(floats).timestamp_ns.tolist() == [1_700_000_000_000_000_000, 1_700_000_000_100_000_000]
     text = tmp_path / "text.csv"
     text.write_text("timestamp_s,lat,lon,heading_deg\n0,60.1,24.9,0\n0.1,north,24.9,0\n")
-    with pytest.raises(LogError, match="row 1 has a lat that is not a number"):
+    with pytest.raises(LogError, match=r"row 1 \(line 3\) has a lat that is not a number"):
         read_gps_log(text)
