@@ -1,9 +1,11 @@
 """plan / extract for one run, composed of the sources, priors and shard writers.
 
-Per log, every source is parsed, projected and indexed once (:class:`LogExtractor`); per frame, the work
-is an index lookup, a clip, a resample, a draw and a warp. Frames are cut into shards by
-(log, frame_index // frames_per_shard), so the output does not depend on the number of workers; each shard
-is written under a temporary name and renamed, and the manifest is saved after every shard.
+Per log, every source is parsed, projected and indexed once (:class:`LogExtractor`; the OSM extract once
+per process, its projection once per CRS); per shard, the SD clip and resample run over all its frames at
+once; per frame, the rest is an index lookup, a draw and a warp. Frames are cut into shards by
+(log, frame_index // frames_per_shard), so the output does not depend on the number or kind of workers
+(:class:`ShardWriter` serves both executors); each shard is written under a temporary name and renamed,
+and the manifest is saved after every shard.
 """
 
 from __future__ import annotations
