@@ -133,6 +133,7 @@ def extract(
             f"wrote {len(report.written)} shard file(s), {report.frames_written} frames in {elapsed:.2f} s; "
             f"skipped {len(report.skipped)} finished shard(s); manifest: {out_dir / 'manifest.json'}",
             highlight=False,
+            soft_wrap=True,
         )
     if report.failures:
         for f in report.failures[1:]:

@@ -4,8 +4,9 @@ Learned BEV queries stand in for a sensor BEV; UMPE fuses the frame's priors int
 predicts the ground-truth map raster (divider, ped_crossing, boundary) rendered from ``gt_points`` /
 ``gt_class`` / ``gt_mask``. SourceDropout drops sources during training so one model serves every subset.
 
-    python examples/train_umpe.py out/demo --steps 200 --channels 64 --out runs/umpe
-    python examples/train_umpe.py out/demo --eval-only runs/umpe/umpe.safetensors
+    priorkit extract examples/pittsburgh/lanes.toml --out out/lanes --workers 0   # frames along the lanes,
+    python examples/train_umpe.py out/lanes --hd-perturb-m 0 --out runs/umpe      # area split, HD perturbed
+    python examples/train_umpe.py out/lanes --eval-only runs/umpe/umpe.safetensors
 
 It logs loss and per-class IoU, saves and loads checkpoints (the state_dict in safetensors, plus a JSON
 sidecar with the configuration; never a pickled object), and prints a table shaped like the paper's
