@@ -8,7 +8,9 @@ The public API::
 
     from priorkit import load_config, extract
     config = load_config("examples/pittsburgh/demo.toml")
-    report = extract(config, "out/")
+    print(plan(config))                 # what would be done, per log
+    report = extract(config, "out/")    # shards + manifest.json
+    assert validate_dir("out/").ok
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ __version__ = "0.1.0"
 
 from priorkit.config import EgoWindow, RunConfig, load_config  # noqa: E402
 from priorkit.errors import PriorkitError  # noqa: E402
-from priorkit.pipeline import ExtractReport, extract, plan  # noqa: E402
+from priorkit.pipeline import ExtractReport, align, extract, fetch, plan  # noqa: E402
+from priorkit.shards.validate import validate_dir  # noqa: E402
 from priorkit.priors.base import Absent, ElementSet, EncodedImage, Pose, VectorPrior  # noqa: E402
 
 __all__ = [
@@ -29,6 +32,9 @@ __all__ = [
     "ExtractReport",
     "extract",
     "plan",
+    "fetch",
+    "align",
+    "validate_dir",
     "Absent",
     "ElementSet",
     "EncodedImage",
