@@ -87,3 +87,11 @@ def test_fetch_only_settings_do_not_change_the_config_hash(tmp_path):
     moved = tmp_path / "elsewhere"
     moved.mkdir()
     assert load_config(_write(moved, base)).config_hash() == a.config_hash()  # and hashed relative to it
+
+
+def test_package_version_matches_its_metadata():
+    from importlib.metadata import version
+
+    import priorkit
+
+    assert priorkit.__version__ == version("priorkit")
