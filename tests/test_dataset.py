@@ -207,6 +207,22 @@ def test_iterable_split_by_rank_and_worker(synth: Path) -> None:
     assert len(seen) == 170 and len(set(seen)) == 170
 
 
+def test_even_iterable_gives_every_rank_the_same_number_of_samples(synth: Path) -> None:
+    counts, seen = [], []
+    for rank in range(3):  # 3 ranks x 2 workers over 170 frames: the plain split is uneven
+        ds = PriorIterableDataset(synth, shuffle=True, seed=5, rank=rank, world_size=3, even=True, max_polylines=8)
+        plain = PriorIterableDataset(synth, shuffle=True, seed=5, rank=rank, world_size=3, max_polylines=8)
+        n = 0
+        for batch in DataLoader(ds, batch_size=4, num_workers=2, collate_fn=collate_priors):
+            n += len(batch["log_id"])
+            seen += list(zip(batch["log_id"], batch["frame_index"].tolist()))
+        counts.append((n, sum(1 for _ in plain)))
+    assert len({n for n, _ in counts}) == 1  # even: every rank the same
+    assert len({p for _, p in counts}) > 1  # (and the case is one where the plain split is not)
+    assert counts[0][0] == 2 * ds.samples_per_reader(3, 2)
+    assert len(set(seen)) == len(seen)  # still disjoint
+
+
 # ------------------------------------------------------------------------------------------ bad input
 @pytest.mark.parametrize("fmt", ["parquet", "mcap"])
 def test_corrupt_shard_names_shard_and_row_group(synth: Path, tmp_path: Path, fmt: str) -> None:

@@ -507,6 +507,10 @@ class PriorIterableDataset(IterableDataset):
     A unreadable unit raises (ShardError naming shard and row group) or, with ``skip_corrupt``, is
     skipped and counted in :attr:`skipped` (per process).
 
+    ``even``: for DistributedDataParallel, every reader yields the same number of samples this epoch (the
+    smallest share of any reader; the few samples beyond it wait for another epoch's shuffle), so no rank
+    waits for another at the end of an epoch. Off by default: then every frame is read once.
+
     Other keyword arguments are those of :class:`PriorDataset`.
     """
 
@@ -518,11 +522,13 @@ class PriorIterableDataset(IterableDataset):
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
+        even: bool = False,
         **kwargs: Any,
     ) -> None:
         self.dataset = PriorDataset(root_or_manifest, **kwargs)
         self.shuffle, self.seed, self.epoch = shuffle, seed, 0
         self.rank, self.world_size = rank, world_size
+        self.even = even
 
     @property
     def skipped(self) -> list[tuple[str, int | None, str]]:
@@ -541,12 +547,33 @@ class PriorIterableDataset(IterableDataset):
         reader, readers = rank * num_workers + worker, world_size * num_workers
         return [int(u) for u in order[reader::readers]]
 
+    def samples_per_reader(self, world_size: int, num_workers: int) -> int:
+        """With ``even``: the samples each reader yields this epoch (the smallest reader's share)."""
+        ds = self.dataset
+        shares = [
+            sum(ds.unit_rows(u) for u in self.units_for(r, world_size, w, num_workers))
+            for r in range(world_size)
+            for w in range(num_workers)
+        ]
+        return min(shares) if shares else 0
+
     def __iter__(self) -> Iterator[dict[str, Any]]:
         rank, world_size = _distributed()
         rank = self.rank if self.rank is not None else rank
         world_size = self.world_size if self.world_size is not None else world_size
         info = get_worker_info()
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        samples = self._samples(rank, world_size, worker, num_workers)
+        if not self.even:
+            yield from samples
+            return
+        quota = self.samples_per_reader(world_size, num_workers)
+        for k, sample in enumerate(samples):
+            if k >= quota:
+                return
+            yield sample
+
+    def _samples(self, rank: int, world_size: int, worker: int, num_workers: int) -> Iterator[dict[str, Any]]:
         ds = self.dataset
         for unit in self.units_for(rank, world_size, worker, num_workers):
             rows = np.arange(ds.unit_rows(unit))
