@@ -61,6 +61,9 @@ __all__ = [
     "align",
 ]
 
+#: The reason recorded for the HD prior and ground truth when the window holds a cut of the map's crop.
+AT_MAP_CROP = "window reaches the HD map's crop edge"
+
 #: The reason recorded for the SD priors when the config names an Overpass endpoint that was not fetched.
 OSM_NOT_FETCHED = "OSM not fetched (run priorkit fetch)"
 
@@ -246,6 +249,7 @@ class LogExtractor:
     gt: GroundTruthBuilder | None = None
     satellite: SatellitePrior | None = None
     sources: dict[str, Any] = field(default_factory=dict)
+    hd_clear: np.ndarray | None = None
 
     @classmethod
     def for_log(cls, config: RunConfig, frames: LogFrames) -> "LogExtractor":
@@ -289,8 +293,13 @@ class LogExtractor:
         else:
             sources["sd"] = {"kind": "absent", "reason": sd_reason}
         hd = gt = None
+        hd_clear = None
         if config.hd is not None:
             hd_map = load_hd_map(frames, config.hd)
+            if hd_map is not None:
+                hd_clear = hd_map.windows_clear_of_cuts(
+                    frames.x_m, frames.y_m, frames.yaw_rad, window.half_length_m, window.half_width_m
+                )
             hd = HdPrior.for_log(hd_map, window, config.hd.perturb)
             gt = GroundTruthBuilder.for_log(hd_map, window)
             sources["hd"] = hd.describe()
@@ -303,7 +312,7 @@ class LogExtractor:
             sources["satellite_zooms"] = _satellite_zooms(config, frames)
         else:
             sources["satellite"] = {"kind": "absent", "reason": NOT_CONFIGURED}
-        return cls(config, frames, network, sd_reason, covered, offsets, chunks, hd, gt, satellite, sources)
+        return cls(config, frames, network, sd_reason, covered, offsets, chunks, hd, gt, satellite, sources, hd_clear)
 
     def metadata(self) -> dict[str, Any]:
         """The shard metadata for this log's shards (the satellite's zooms as used so far)."""
@@ -358,6 +367,10 @@ class LogExtractor:
         not_configured = Absent(NOT_CONFIGURED)
         hd, hd_offset = self.hd.extract(pose) if self.hd is not None else (not_configured, None)
         gt = self.gt.extract(pose) if self.gt is not None else not_configured
+        if self.hd_clear is not None and not self.hd_clear[i] and not isinstance(hd, Absent):
+            # The window holds a point where the map's crop cuts a lane: the road would seem to end there.
+            # Absent, not partial (as SD is at the OSM extract's edge).
+            hd, hd_offset, gt = Absent(AT_MAP_CROP), None, Absent(AT_MAP_CROP)
         satellite = self.satellite.extract(pose) if self.satellite is not None else not_configured
         return FrameRecord(
             log_id=frames.log_id,

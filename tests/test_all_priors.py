@@ -157,8 +157,9 @@ seed = 7
 
 
 def test_lane_frames_give_thousands_of_split_frames(tmp_path):
-    # The demo map's lanes sampled every metre: 4,179 poses; the area split (100 m tiles, a 33.5 m buffer
-    # between train and val so no val window overlaps a train one) keeps 1,126 train and 784 val frames.
+    # The demo map's lanes sampled every metre: 4,179 poses, of which 2,080 see the archive's crop cut in
+    # their window and are left out; the area split of the other 2,099 (100 m tiles, a 33.5 m buffer between
+    # train and val so no val window overlaps a train one) keeps 783 train and 280 val frames.
     cfg = tmp_path / "lanes.toml"
     cfg.write_text(
         f"""
@@ -176,13 +177,14 @@ frames_per_shard = 1000
     result = runner.invoke(app, ["extract", str(cfg), "--out", str(tmp_path / "out"), "--workers", "2"])
     assert result.exit_code == 0, result.output
     summary = json.loads(runner.invoke(app, ["inspect", str(tmp_path / "out"), "--json"]).stdout)
-    assert summary["frames"] == 1126 + 784
+    assert summary["frames"] == 783 + 280
     assert summary["frame_sources"] == {"lanes": summary["frames"]}
-    assert summary["splits"] == {"train": 1126, "val": 784}
+    assert summary["splits"] == {"train": 783, "val": 280}
     plan = json.loads(runner.invoke(app, ["plan", str(cfg), "--json"]).stdout.strip().splitlines()[0])
-    assert plan["splits"] == {"train": 1126, "val": 784}
+    assert plan["splits"] == {"train": 783, "val": 280}
     report = plan["area_split"]
-    assert (report["train"], report["val"], report["dropped"], report["total"]) == (1126, 784, 2269, 4179)
+    assert (report["train"], report["val"], report["dropped"], report["total"]) == (783, 280, 1036, 2099)
+    assert report["at_crop_cut"] == 2080
     assert summary["presence"]["hd"] == {"present": summary["frames"]}
 
 
@@ -228,7 +230,7 @@ def test_overlapping_maps_share_one_area_split(tmp_path):
         shutil.copytree(LOG, tmp_path / name)
     cfg = tmp_path / "lanes.toml"
     cfg.write_text(
-        f"""
+        """
 [frames]
 source = "lanes"
 logs = ["log-a", "log-b"]

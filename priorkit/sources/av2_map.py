@@ -116,6 +116,7 @@ def parse_av2_map(data: Any, path: Path, crs: LogCRS) -> HdMap:
                 "left_mark": str(seg["left_lane_mark_type"]),
                 "right_mark": str(seg["right_lane_mark_type"]),
                 "successors": [int(s) for s in (seg.get("successors") or [])],
+                "predecessors": [int(s) for s in (seg.get("predecessors") or [])],
                 "left_neighbor": seg.get("left_neighbor_id"),
                 "right_neighbor": seg.get("right_neighbor_id"),
                 "is_intersection": bool(seg.get("is_intersection", False)),
@@ -154,12 +155,19 @@ def parse_av2_map(data: Any, path: Path, crs: LogCRS) -> HdMap:
         crossings.append(np.vstack([e1, e2[::-1], e1[:1]]))
 
     dividers, n_painted = _painted_dividers(lanes)
-    centrelines, two_way, ids = [], [], []
+    centrelines, two_way, ids, cuts = [], [], [], []
     for lid, lane in lanes.items():
         n = max(2, int(math.ceil(max(_length(lane["left"]), _length(lane["right"])) / 1.0)) + 1)
-        centrelines.append(0.5 * (_resample(lane["left"], n) + _resample(lane["right"], n)))
+        centreline = 0.5 * (_resample(lane["left"], n) + _resample(lane["right"], n))
+        centrelines.append(centreline)
         two_way.append(False)
         ids.append(lid)
+        # The archive is a crop of the city map: a lane whose successor (predecessor) is not in it is cut
+        # at its end (start).
+        if any(s not in lanes for s in lane["successors"]):
+            cuts.append(centreline[-1])
+        if any(p not in lanes for p in lane["predecessors"]):
+            cuts.append(centreline[0])
     roads = Av2RoadCentrelines(lanes)
     return HdMap.from_layers(
         dataset="av2",
@@ -175,7 +183,13 @@ def parse_av2_map(data: Any, path: Path, crs: LogCRS) -> HdMap:
         roads=roads,
         drivable=drivable,
         attribution=(AV2_ATTRIBUTION,),
-        stats={"lane_segments": len(lanes), "painted_boundary_pieces": n_painted, "drivable_areas": len(polys)},
+        stats={
+            "lane_segments": len(lanes),
+            "painted_boundary_pieces": n_painted,
+            "drivable_areas": len(polys),
+            "crop_cuts": len(cuts),
+        },
+        cut_points=np.asarray(cuts, dtype=np.float64).reshape(-1, 2),
     )
 
 

@@ -312,6 +312,7 @@ class HdMap:
     attribution: tuple[str, ...]
     log_id: str = ""
     stats: dict[str, Any] = dataclasses.field(default_factory=dict)
+    cut_points: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
 
     @classmethod
     def from_layers(
@@ -332,11 +333,13 @@ class HdMap:
         attribution: tuple[str, ...],
         log_id: str = "",
         stats: dict[str, Any] | None = None,
+        cut_points: np.ndarray | None = None,
     ) -> "HdMap":
         """Build and index a map from its layers (lists of [n, 2] log-CRS arrays; rings closed).
 
         ``drivable``: the map's drivable area (a shapely geometry); the coverage is it grown by
-        :data:`COVERAGE_MARGIN_M`.
+        :data:`COVERAGE_MARGIN_M`. ``cut_points``: [K, 2] where the map's lanes are cut by its crop (a lane
+        whose successor or predecessor is not in the map ends or starts there).
         """
         layers = [
             (ElementClass.DIVIDER, dividers, False),
@@ -381,6 +384,7 @@ class HdMap:
             attribution=tuple(attribution),
             log_id=log_id,
             stats=all_stats,
+            cut_points=np.zeros((0, 2)) if cut_points is None else np.asarray(cut_points, np.float64).reshape(-1, 2),
         )
 
     @functools.cached_property
@@ -411,6 +415,23 @@ class HdMap:
     def contains(self, x_m: np.ndarray | float, y_m: np.ndarray | float) -> np.ndarray:
         """Whether ego positions (log-CRS metres) lie in the map's coverage, [F] bool (or a bool)."""
         return shapely.contains_xy(self.coverage, x_m, y_m)
+
+    def windows_clear_of_cuts(
+        self, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, half_length_m: float, half_width_m: float
+    ) -> np.ndarray:
+        """Whether each pose's window holds none of the map's :attr:`cut_points`, [F] bool.
+
+        A window that holds one shows the crop's cut as the end of a road (a boundary across it, nothing
+        beyond), which the map does not say about the world.
+        """
+        x, y, yaw = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (x_m, y_m, yaw_rad))
+        if self.cut_points.shape[0] == 0 or x.size == 0:
+            return np.ones(x.shape[0], dtype=bool)
+        dx = self.cut_points[None, :, 0] - x[:, None]
+        dy = self.cut_points[None, :, 1] - y[:, None]
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        ex, ey = c * dx + s * dy, c * dy - s * dx
+        return ~((np.abs(ex) <= half_length_m) & (np.abs(ey) <= half_width_m)).any(axis=1)
 
     def bounds_m(self) -> tuple[float, float, float, float]:
         """(min_x, min_y, max_x, max_y) of the map's coverage, log-CRS metres."""

@@ -111,6 +111,8 @@ def sample_lane_frames(
     split is made.
     """
     x, y, yaw, _lane = sample_lane_poses(hd_map, spacing_m)
+    clear = hd_map.windows_clear_of_cuts(x, y, yaw, window.half_length_m, window.half_width_m)
+    x, y, yaw = x[clear], y[clear], yaw[clear]
     split = _split_for(x, y, official_split, split_tile_m, split_val_fraction, split_seed, window)
     return _lane_log_frames(hd_map, x, y, yaw, split, log_id, drop_buffer), split
 
@@ -233,11 +235,19 @@ def lane_frames_jointly(
 ) -> list[tuple[LogFrames, dict[str, Any]]]:
     """Lane frames of several maps with ONE area split per CRS over all of them.
 
-    Maps of one city (several Argoverse 2 logs of PIT, say) overlap: split separately, one place could be
+    Poses whose window would hold a point where the map's crop cuts a lane are not sampled. Maps of one
+    city (several Argoverse 2 logs of PIT, say) overlap: split separately, one place could be
     val in one map and train in another. Split together, a place has one label, and the buffer holds
     between every train and every val frame of the run in that CRS. Returns (frames, split report) per map.
     """
-    samples = [sample_lane_poses(hd, frames_cfg.lane_spacing_m)[:3] for hd in maps]
+    samples = []
+    cut: list[int] = []
+    for hd in maps:
+        x, y, yaw = sample_lane_poses(hd, frames_cfg.lane_spacing_m)[:3]
+        # Not where the window would hold the crop's cut: the road would seem to end there.
+        clear = hd.windows_clear_of_cuts(x, y, yaw, window.half_length_m, window.half_width_m)
+        samples.append((x[clear], y[clear], yaw[clear]))
+        cut.append(int((~clear).sum()))
     out: list[tuple[LogFrames, dict[str, Any]] | None] = [None] * len(maps)
     by_crs: dict[Any, list[int]] = {}
     for k, hd in enumerate(maps):
@@ -256,6 +266,7 @@ def lane_frames_jointly(
             frames = _lane_log_frames(maps[k], *samples[k], part, None, True)
             report = part.report()
             report["split_over_maps"] = len(members)
+            report["at_crop_cut"] = cut[k]
             out[k] = (frames, report)
             start += n
     return [o for o in out if o is not None]

@@ -63,7 +63,14 @@ def test_lane_frames_fields_and_split(hd):
     report = split.report()
     assert report["train"] == int((frames.split == "train").sum()) and report["val"] == int((frames.split == "val").sum())
     assert report["train"] + report["val"] + report["dropped"] == report["total"] == len(frames) + report["dropped"]
-    assert report["train"] > 500 and report["val"] > 100
+    assert report["train"] > 200 and report["val"] > 100
+    # No kept frame's window holds a point where the archive's crop cuts a lane (its road would seem to end).
+    assert hd.cut_points.shape[0] > 0
+    for i in range(len(frames)):
+        c, sn = np.cos(frames.yaw_rad[i]), np.sin(frames.yaw_rad[i])
+        d = hd.cut_points - [frames.x_m[i], frames.y_m[i]]
+        ex, ey = d @ np.array([c, sn]), d @ np.array([-sn, c])
+        assert not ((np.abs(ex) <= 30) & (np.abs(ey) <= 15)).any()
     tr, va = frames.split == "train", frames.split == "val"
     d = np.hypot(frames.x_m[tr][:, None] - frames.x_m[va][None], frames.y_m[tr][:, None] - frames.y_m[va][None])
     assert d.min() >= 2 * window.half_diagonal_m
