@@ -249,3 +249,34 @@ lane_spacing_m = 2.0
     a, b = by_log["log-a-lanes"], by_log["log-b-lanes"]
     assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
     assert {"train", "val"} <= set(a.values())
+
+
+def test_a_real_frame_at_the_archive_crop_has_no_hd_prior(tmp_path):
+    """An ego on the map whose window holds a crop cut: the HD prior and GT are absent with that reason."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.feather as feather
+
+    from priorkit.sources.av2 import read_av2_log
+    from priorkit.sources.hd_map import load_hd_map
+
+    log = tmp_path / LOG.name
+    shutil.copytree(LOG, log)
+    hd = load_hd_map(read_av2_log(LOG))
+    cut = hd.cut_points[0]
+    inside = np.array([np.mean(read_av2_log(LOG).x_m), np.mean(read_av2_log(LOG).y_m)])
+    poses = np.array([inside, cut + (cut - inside) / np.linalg.norm(cut - inside) * -10.0])  # 10 m short of the cut
+    feather.write_feather(
+        pa.table({"timestamp_ns": [0, 100_000_000], "qw": [1.0, 1.0], "qx": [0.0, 0.0], "qy": [0.0, 0.0], "qz": [0.0, 0.0],
+                  "tx_m": poses[:, 0], "ty_m": poses[:, 1], "tz_m": [0.0, 0.0]}),
+        log / "city_SE3_egovehicle.feather",
+    )
+    cfg = tmp_path / "crop.toml"
+    cfg.write_text(f'[frames]\nsource = "av2"\nlogs = ["{log}"]\n[hd]\n')
+    assert runner.invoke(app, ["extract", str(cfg), "--out", str(tmp_path / "out")]).exit_code == 0
+    first, second = _rows(tmp_path / "out")
+    assert first["present"]["hd"] and first["present"]["gt"]
+    assert hd.contains(*poses[1])  # on the map...
+    assert second["absent_reason"]["hd"] == second["absent_reason"]["gt"] == "window reaches the HD map's crop edge"
+    assert second["hd_points"] == [] and second["gt_points"] == []
