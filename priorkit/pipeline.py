@@ -411,10 +411,6 @@ class LogExtractor:
             out[j] = (vectors[k], raster)
         return out
 
-    def shard_tasks(self) -> list[tuple[int, np.ndarray]]:
-        """(shard_index, frame positions) for every shard of this log."""
-        return shard_tasks(self.frames, self.config.output.frames_per_shard)
-
 
 def shard_tasks(frames: LogFrames, frames_per_shard: int) -> list[tuple[int, np.ndarray]]:
     """(shard_index, frame positions) for every shard of a log: a pure function of the frame indices."""
