@@ -35,6 +35,8 @@ SD_CLASSES: tuple[str, ...] = (
 MAP_CLASSES: tuple[str, ...] = ("divider", "ped_crossing", "boundary")
 #: Order of the four priors in ``batch["present"]``.
 PRIOR_ORDER: tuple[str, ...] = ("hd", "sd", "satellite", "sd_raster")
+#: Normalisations of the raster backbone (``UMPEConfig.raster_norm``); none uses batch statistics.
+RASTER_NORMS: tuple[str, ...] = ("group", "frozen_bn")
 
 
 def _is_unit_axis(axis: tuple[float, float]) -> bool:
@@ -131,7 +133,7 @@ class UMPEConfig:
         min_wavelength_m / max_wavelength_m: the frequencies' wavelengths, geometrically spaced.
         encoder_layers: transformer encoder layers over polylines (6).
         heads: attention heads, in the polyline encoder and in the dual cross-attention.
-        ffn_dim: feed-forward width of the polyline encoder; None = 1.5·C (see docs/model.md).
+        ffn_dim: feed-forward width of the polyline encoder; None = 1.25·C (see docs/model.md).
         dropout: dropout inside the polyline encoder.
         eps: lower bound of the confidence clamp and the epsilon of log(pi + eps) in the gates.
         vector_max_shift_m / vector_max_rot_rad: bounds of the vector SE(2) pre-alignment (tanh-bounded).
@@ -143,6 +145,11 @@ class UMPEConfig:
         film_dim: D, width of the learned raster source embedding.
         raster_output_stride: 32 (plain ResNet-18, the paper), 16 or 8 (last stages dilated instead of
             strided: same parameters, finer raster features, more compute).
+        raster_norm: the ResNet-18's normalisation, chosen so that no frame's output depends on the other
+            frames of its batch, in train mode too: ``"group"`` (GroupNorm, 32 groups: per-sample
+            statistics, for training from scratch; the default) or ``"frozen_bn"`` (batch norm that always
+            uses its stored statistics and never updates them, MapTR's ``norm_eval`` backbones: for
+            ImageNet weights mapped onto ``raster_encoder.backbone``). Same parameter count either way.
     """
 
     channels: int = 256
@@ -169,6 +176,7 @@ class UMPEConfig:
     raster_align_hidden: int | None = None
     film_dim: int = 64
     raster_output_stride: int = 32
+    raster_norm: str = "group"
 
     def __post_init__(self) -> None:
         if self.channels < 1 or self.heads < 1 or self.channels % self.heads:
@@ -186,6 +194,8 @@ class UMPEConfig:
         for name in ("vector_max_shift_m", "vector_max_rot_rad", "raster_max_shift_m", "raster_max_rot_rad"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.raster_norm not in RASTER_NORMS:
+            raise ValueError(f"raster_norm must be one of {RASTER_NORMS}, got {self.raster_norm!r}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
@@ -197,7 +207,7 @@ class UMPEConfig:
     @property
     def ffn_width(self) -> int:
         """Feed-forward width of the polyline encoder."""
-        return self.ffn_dim if self.ffn_dim is not None else (3 * self.channels) // 2
+        return self.ffn_dim if self.ffn_dim is not None else (5 * self.channels) // 4
 
     @property
     def se2_width(self) -> int:

@@ -2,10 +2,24 @@
 
 BEV tokens X [B, L, C] (L = H·W) are the queries; each source's polyline tokens are keys and values,
 attended *separately* (one softmax per source, so a source with many polylines does not crowd out one with
-few). W_Q, W_K, W_V (and the output projection) are shared by the two sources, as in the paper's notation;
-Q = X W_Q is computed once. The logits get log(clamp(U, eps, 1)) added, broadcast over queries and heads,
-and padded polylines are masked out. A frame with no polyline in a source gets exactly zero from it
-(never a softmax over an all-masked row, which is NaN).
+few):
+
+    Y^src = softmax(Q (K^src)^T / sqrt(d) + log clamp(U^src, eps, 1)) V^src,   Q = X W_Q,
+    K^src = T^src W_K^src,   V^src = T^src W_V^src.
+
+W_Q is shared (one set of queries, computed once); W_K and W_V are one pair *per source*: the paper's
+Tab. 2 adds 0.1 M parameters going from single to dual attention, which is one more C x C pair of K / V
+projections (2 x 65,792 at C = 256) and nothing else (docs/model.md, "Departures"). As in Eq. 2 there is
+no output projection: the heads' outputs are concatenated into Y^src [B, L, C].
+
+W_V^src (weight and bias) is initialised to zero, so at initialisation every Y^src is exactly zero and the
+vector path adds nothing to the BEV tokens (do-no-harm, like the raster path's zero-initialised W); W_V
+still gets a gradient at the first step (the attention weights and the tokens are not zero), the rest of
+the vector path from the second on.
+
+The logits get log(clamp(U, eps, 1)) added, broadcast over queries and heads, and padded polylines are
+masked out. A frame with no polyline in a source gets exactly zero from it (never a softmax over an
+all-masked row, which is NaN).
 """
 
 from __future__ import annotations
@@ -17,20 +31,31 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 
-class DualCrossAttention(nn.Module):
-    """Multi-head cross-attention from BEV queries to polyline tokens, with a confidence bias."""
+#: The vector sources, each with its own K / V projections.
+VECTOR_SOURCES: tuple[str, str] = ("hd", "sd")
 
-    def __init__(self, channels: int, heads: int, eps: float) -> None:
+
+class DualCrossAttention(nn.Module):
+    """Multi-head cross-attention from BEV queries to each source's polyline tokens, with a confidence bias.
+
+    Parameters: ``q_proj`` (shared), ``k_proj[src]`` and ``v_proj[src]`` per source (``v_proj`` zero at
+    initialisation). At C = 256: 3 x 65,792 + 2 x 65,792 = 328,960.
+    """
+
+    def __init__(self, channels: int, heads: int, eps: float, sources: tuple[str, ...] = VECTOR_SOURCES) -> None:
         super().__init__()
         if channels % heads:
             raise ValueError(f"channels ({channels}) must be a multiple of heads ({heads})")
         self.channels = channels
         self.heads = heads
         self.eps = eps
+        self.sources = tuple(sources)
         self.q_proj = nn.Linear(channels, channels)
-        self.k_proj = nn.Linear(channels, channels)
-        self.v_proj = nn.Linear(channels, channels)
-        self.out_proj = nn.Linear(channels, channels)
+        self.k_proj = nn.ModuleDict({src: nn.Linear(channels, channels) for src in self.sources})
+        self.v_proj = nn.ModuleDict({src: nn.Linear(channels, channels) for src in self.sources})
+        for layer in self.v_proj.values():
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
 
     def project_queries(self, x: Tensor) -> Tensor:
         """Q = X W_Q for BEV tokens x [B, L, C] -> [B, heads, L, d]."""
@@ -47,7 +72,7 @@ class DualCrossAttention(nn.Module):
         neg_inf = torch.full_like(log_u, float("-inf"))
         return torch.where(keep, torch.where(mask, log_u, torch.zeros_like(log_u)), neg_inf)[:, None, None, :]
 
-    def attend(self, queries: Tensor, tokens: Tensor, confidence: Tensor, mask: Tensor,
+    def attend(self, queries: Tensor, tokens: Tensor, confidence: Tensor, mask: Tensor, *, source: str,
                return_weights: bool = False) -> tuple[Tensor, Tensor | None]:
         """One source's Y^src.
 
@@ -56,6 +81,7 @@ class DualCrossAttention(nn.Module):
             tokens: polyline tokens T_vec [B, N, C].
             confidence: U [B, N] in (0, 1).
             mask: [B, N] bool, true = real polyline of a present source.
+            source: "hd" or "sd": whose K / V projections to use.
             return_weights: also return the attention weights [B, heads, L, N] (for tests; memory heavy).
 
         Returns:
@@ -66,8 +92,10 @@ class DualCrossAttention(nn.Module):
         if n == 0:
             zeros = queries.new_zeros(b, l, self.channels)
             return zeros, (queries.new_zeros(b, h, l, 0) if return_weights else None)
-        k = self.k_proj(tokens).view(b, n, h, d).transpose(1, 2)
-        v = self.v_proj(tokens).view(b, n, h, d).transpose(1, 2)
+        if source not in self.k_proj:
+            raise ValueError(f"unknown vector source {source!r}; expected one of {self.sources}")
+        k = self.k_proj[source](tokens).view(b, n, h, d).transpose(1, 2)
+        v = self.v_proj[source](tokens).view(b, n, h, d).transpose(1, 2)
         bias = self.bias(confidence, mask).to(queries.dtype)
         weights = None
         if return_weights:
@@ -76,7 +104,7 @@ class DualCrossAttention(nn.Module):
             out = weights @ v
         else:
             out = F.scaled_dot_product_attention(queries, k, v, attn_mask=bias)
-        y = self.out_proj(out.transpose(1, 2).reshape(b, l, self.channels))
+        y = out.transpose(1, 2).reshape(b, l, self.channels)
         has_any = mask.any(1)
         if bool(has_any.all()):  # the common case: skip a full-size multiply by ones
             return y, weights

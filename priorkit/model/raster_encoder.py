@@ -6,7 +6,10 @@ the BEV grid; SE(2) micro-alignment regressed from the raster features and the B
 ``affine_grid`` / ``grid_sample``; then presence-normalised channel-wise gating into Z̄ [B, H·W, C].
 
 Only the frames in which a raster is present go through the backbone (absent rasters are never read, so
-their values, and batch norm statistics, cannot leak into present ones). The 1x1 projection is applied
+their values cannot leak into present ones), and the backbone uses no batch statistics
+(``UMPEConfig.raster_norm``): a frame's raster features are its own, in train mode too. One micro-alignment
+regressor serves both sources, as the backbone does: its input, the FiLM-conditioned features, already says
+which source it looks at (docs/model.md, "Departures"). The 1x1 projection is applied
 before the resize: both are linear and the bilinear weights sum to one, so this equals the paper's order
 (resize after projection) exactly, at a fraction of the cost.
 """
@@ -50,7 +53,7 @@ class RasterEncoder(nn.Module):
         self.config = config
         c, d = config.channels, config.film_dim
         self.source_embedding = nn.Sequential(nn.Linear(len(RASTER_SOURCES), d), nn.GELU(), nn.Linear(d, d))
-        self.backbone = FiLMResNet18(d, config.raster_output_stride)
+        self.backbone = FiLMResNet18(d, config.raster_output_stride, config.raster_norm)
         self.proj = nn.Conv2d(FiLMResNet18.out_channels, c, 1)
         self.align = RasterSE2Head(c, config.raster_align_width, config.raster_max_shift_m, config.raster_max_rot_rad)
         self.gate = PresenceGate(c, config.gate_width, config.eps)

@@ -7,29 +7,59 @@ from the source embedding c [B, D], broadcast over space, after each of the four
 
 ``output_stride`` 32 is the plain network; 16 or 8 replace the stride of the last stage(s) by dilation
 (same parameters, finer output).
+
+Normalisation (``norm``): no layer uses batch statistics, so in train mode as in eval mode a frame's
+features never depend on the other frames of its batch (nor on which sources share the backbone's batch).
+``"group"``: GroupNorm with 32 groups (per-sample statistics; for training from scratch). ``"frozen_bn"``:
+:class:`FrozenBatchNorm2d`, batch norm that always normalises with its stored running statistics and never
+updates them (MapTR's ResNets run with ``norm_eval``), affine weights still trained; torchvision's
+ImageNet ``resnet18`` state_dict loads into it name for name. Both have 2 parameters per channel, as
+``BatchNorm2d`` has.
 """
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
 STAGE_CHANNELS: tuple[int, int, int, int] = (64, 128, 256, 512)
 
 
-class BasicBlock(nn.Module):
-    """Two 3x3 convolutions with batch norm and an identity (or 1x1 projection) shortcut."""
+class FrozenBatchNorm2d(nn.BatchNorm2d):
+    """Batch norm with frozen statistics: ``(x - running_mean) / sqrt(running_var + eps) * weight + bias``
+    in train and eval mode alike; the running statistics are buffers that training never changes (fresh:
+    mean 0, variance 1). Same state_dict keys as :class:`torch.nn.BatchNorm2d`."""
 
-    def __init__(self, in_ch: int, out_ch: int, stride: int = 1, dilation: int = 1) -> None:
+    def forward(self, x: Tensor) -> Tensor:
+        """x [B, C, h, w] -> [B, C, h, w], each sample on its own."""
+        return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, training=False,
+                            momentum=0.0, eps=self.eps)
+
+
+def make_norm(kind: str, channels: int) -> nn.Module:
+    """The backbone's normalisation layer: ``"group"`` (GroupNorm, 32 groups) or ``"frozen_bn"``."""
+    if kind == "group":
+        return nn.GroupNorm(min(32, channels), channels)
+    if kind == "frozen_bn":
+        return FrozenBatchNorm2d(channels)
+    raise ValueError(f"norm must be 'group' or 'frozen_bn', got {kind!r}")
+
+
+class BasicBlock(nn.Module):
+    """Two 3x3 convolutions with normalisation and an identity (or 1x1 projection) shortcut."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int = 1, dilation: int = 1, norm: str = "group") -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=dilation, dilation=dilation, bias=False)
-        self.bn1 = nn.BatchNorm2d(out_ch)
+        self.bn1 = make_norm(norm, out_ch)
         self.conv2 = nn.Conv2d(out_ch, out_ch, 3, padding=dilation, dilation=dilation, bias=False)
-        self.bn2 = nn.BatchNorm2d(out_ch)
+        self.bn2 = make_norm(norm, out_ch)
         self.relu = nn.ReLU(inplace=True)
         self.downsample: nn.Module | None = None
         if stride != 1 or in_ch != out_ch:
             self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False),
-                                            nn.BatchNorm2d(out_ch))
+                                            make_norm(norm, out_ch))
 
     def forward(self, x: Tensor) -> Tensor:
         """x [B, in_ch, h, w] -> [B, out_ch, h / stride, w / stride]."""
@@ -70,11 +100,11 @@ class FiLMResNet18(nn.Module):
 
     out_channels: int = STAGE_CHANNELS[-1]
 
-    def __init__(self, cond_dim: int, output_stride: int = 32) -> None:
+    def __init__(self, cond_dim: int, output_stride: int = 32, norm: str = "group") -> None:
         super().__init__()
         strides, dilations = _stage_strides(output_stride)
         self.stem = nn.Sequential(
-            nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False), nn.BatchNorm2d(64), nn.ReLU(inplace=True),
+            nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False), make_norm(norm, 64), nn.ReLU(inplace=True),
             nn.MaxPool2d(3, stride=2, padding=1),
         )
         layers: list[nn.Module] = []
@@ -82,8 +112,8 @@ class FiLMResNet18(nn.Module):
         in_ch = 64
         for out_ch, stride, dilation in zip(STAGE_CHANNELS, strides, dilations):
             first_dilation = max(1, dilation // 2) if stride == 1 and dilation > 1 else dilation
-            layers.append(nn.Sequential(BasicBlock(in_ch, out_ch, stride, first_dilation),
-                                        BasicBlock(out_ch, out_ch, 1, dilation)))
+            layers.append(nn.Sequential(BasicBlock(in_ch, out_ch, stride, first_dilation, norm),
+                                        BasicBlock(out_ch, out_ch, 1, dilation, norm)))
             films.append(FiLM(cond_dim, out_ch))
             in_ch = out_ch
         self.layers = nn.ModuleList(layers)

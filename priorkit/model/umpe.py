@@ -189,7 +189,7 @@ class UMPE(nn.Module):
                 ys[src] = x.new_zeros(()).expand(x.shape)
             else:
                 queries = self.cross_attention.project_queries(x) if queries is None else queries
-                ys[src], _ = self.cross_attention.attend(queries, enc.tokens, enc.confidence, mask)
+                ys[src], _ = self.cross_attention.attend(queries, enc.tokens, enc.confidence, mask, source=src)
         vec_present = torch.stack([has["hd"], has["sd"]], 1)
         # Skipping what every frame masks out anyway is exact (hard masking) and saves time.
         if queries is not None:

@@ -1,5 +1,6 @@
-"""Property tests of UMPE (issue 6): do-no-harm, hard masking, no NaN, confidence bias, permutation
-invariance, all 16 presence subsets, gradients everywhere, parameter counts against the paper."""
+"""Property tests of UMPE (issues 6 and 14): do-no-harm at initialisation for all 16 presence subsets, hard
+masking, no NaN, confidence bias, permutation invariance, per-sample independence in train mode, per-source
+K / V projections, gradients everywhere, parameter counts against the paper."""
 
 from __future__ import annotations
 
@@ -251,15 +252,18 @@ def test_polyline_with_eps_confidence_gets_negligible_attention() -> None:
     conf = torch.tensor([[1.0, 0.9, 0.8, 0.7, 1e-9]])  # ...with confidence below eps (clamped to eps)
     mask = torch.ones(1, 5, dtype=torch.bool)
     with torch.no_grad():
-        _, weights = attn.attend(attn.project_queries(x), tokens, conf, mask, return_weights=True)
+        for layer in attn.v_proj.values():  # V is zero at initialisation; give it values to compare outputs
+            layer.weight.normal_(0, 0.2)
+        _, weights = attn.attend(attn.project_queries(x), tokens, conf, mask, source="hd", return_weights=True)
     assert weights is not None
     ratio = weights[..., 4] / weights[..., 0]
     torch.testing.assert_close(ratio, torch.full_like(ratio, eps), rtol=1e-3, atol=0)
     assert float(weights[..., 4].max()) <= eps
     # The fast path (scaled_dot_product_attention) gives the same output as the explicit one.
     with torch.no_grad():
-        y_fast, _ = attn.attend(attn.project_queries(x), tokens, conf, mask)
-        y_slow, _ = attn.attend(attn.project_queries(x), tokens, conf, mask, return_weights=True)
+        y_fast, _ = attn.attend(attn.project_queries(x), tokens, conf, mask, source="hd")
+        y_slow, _ = attn.attend(attn.project_queries(x), tokens, conf, mask, source="hd", return_weights=True)
+    assert float(y_fast.abs().max()) > 0.1
     torch.testing.assert_close(y_fast, y_slow, rtol=1e-4, atol=1e-5)
 
 
@@ -269,7 +273,7 @@ def test_padded_polylines_get_no_attention() -> None:
     mask = torch.tensor([[True, True, False, False], [False, False, False, False]])
     with torch.no_grad():
         _, w = attn.attend(attn.project_queries(torch.randn(2, 9, 16)), torch.randn(2, 4, 16),
-                           torch.rand(2, 4), mask, return_weights=True)
+                           torch.rand(2, 4), mask, source="sd", return_weights=True)
     assert w is not None and torch.isfinite(w).all()
     assert float(w[0, ..., 2:].abs().max()) == 0.0
 
@@ -321,14 +325,21 @@ def test_model_accepts_any_grid_size(
     assert out.x.shape == (2, 12 * 7, 16)
 
 
-def test_parameter_counts_match_the_paper_within_15_percent() -> None:
+def test_parameter_counts_match_the_paper_within_5_percent() -> None:
     with torch.device("meta"):
         model = UMPE(UMPEConfig())  # C = 256, the paper's setting; meta: no memory, no forward
     counts = model.parameter_counts()
     for group in ("vector", "raster", "total"):
         measured = counts[group] / 1e6
-        assert abs(measured - PAPER_PARAMS_M[group]) <= 0.15 * PAPER_PARAMS_M[group], (group, measured)
+        assert abs(measured - PAPER_PARAMS_M[group]) <= 0.05 * PAPER_PARAMS_M[group], (group, measured)
     assert counts["total"] == counts["vector"] + counts["raster"]
+    # Tab. 2: dual attention costs 0.1 M over single attention = one more K / V pair (C x C + C each).
+    attn = sum(p.numel() for p in model.cross_attention.parameters())
+    assert attn == 5 * (256 * 256 + 256)
+    for norm in ("group", "frozen_bn"):
+        with torch.device("meta"):
+            other = UMPE(UMPEConfig(raster_norm=norm)).parameter_counts()
+        assert other == counts
 
 
 def test_se2_corrections_are_the_identity_at_initialisation(
@@ -347,3 +358,157 @@ def test_se2_corrections_are_the_identity_at_initialisation(
     m = batch["hd_mask"]
     torch.testing.assert_close(enc.points[m], batch["hd_points"][m], rtol=0, atol=0)
     assert float(out.aux_loss) == 0.0
+
+
+# ------------------------------------------------------------------------------------ issue 14
+def test_do_no_harm_at_init_for_every_subset(
+    small_config: UMPEConfig,
+    build_model: Callable[..., UMPE],
+    bev_tokens: Callable[..., torch.Tensor],
+    make_batch: Callable[..., dict],
+    all_subsets: Callable[[], torch.Tensor],
+) -> None:
+    """At initialisation X_UMPE = LN(X) exactly, whatever is present: the vector path (zero W_V) and the
+    raster path (zero W) both add exactly nothing, even with alpha at the schedule's top."""
+    model = build_model(small_config, trained=False)
+    model.set_alpha(0.6)
+    present = all_subsets()
+    batch = make_batch(small_config, present, seed=21)
+    x = bev_tokens(small_config, 16, seed=3)
+    with torch.no_grad():
+        out = model(x, batch)
+        ln = model.fusion.norm_y(x)
+    assert bool(out.effective_present[:, :2].any())  # vector sources really are present in some frames
+    torch.testing.assert_close(out.x, ln, rtol=0, atol=0)
+    torch.testing.assert_close(out.x, torch.nn.functional.layer_norm(x, (small_config.channels,)))
+    # Other polylines change nothing either: no prior can move a fresh model.
+    g = torch.Generator().manual_seed(9)
+    moved = dict(batch)
+    for src in ("hd", "sd"):
+        pts = batch[f"{src}_points"]
+        moved[f"{src}_points"] = torch.where(batch[f"{src}_mask"][:, :, None, None],
+                                             torch.randn(pts.shape, generator=g) * 10, pts)
+    with torch.no_grad():
+        other = model(x, moved).x
+    torch.testing.assert_close(other, ln, rtol=0, atol=0)
+
+
+def test_vector_path_learns_from_the_first_step(
+    small_config: UMPEConfig,
+    build_model: Callable[..., UMPE],
+    bev_tokens: Callable[..., torch.Tensor],
+    make_batch: Callable[..., dict],
+) -> None:
+    """Do-no-harm is not a dead path: W_V gets a gradient at step 0 and, after one step, a frame with HD
+    polylines is moved away from LN(X) while a frame without priors stays exactly LN(X)."""
+    model = build_model(small_config, trained=False).train()
+    present = torch.tensor([[True, False, False, False], [False, False, False, False]])
+    batch = make_batch(small_config, present, seed=22)
+    x = bev_tokens(small_config, 2, seed=4)
+    target = torch.randn_like(x)
+    loss = (model(x, batch).x - target).square().mean()
+    loss.backward()
+    assert float(model.cross_attention.v_proj["hd"].weight.grad.abs().max()) > 0
+    assert model.cross_attention.v_proj["sd"].weight.grad is None or float(
+        model.cross_attention.v_proj["sd"].weight.grad.abs().max()) == 0  # no SD in the batch
+    torch.optim.SGD(model.parameters(), lr=1.0).step()
+    with torch.no_grad():
+        out = model.eval()(x, batch).x
+        ln = model.fusion.norm_y(x)
+    assert float((out[0] - ln[0]).norm() / ln[0].norm()) > 1e-3
+    torch.testing.assert_close(out[1], ln[1], rtol=0, atol=0)
+
+
+def test_kv_projections_are_per_source(
+    small_config: UMPEConfig,
+    build_model: Callable[..., UMPE],
+    bev_tokens: Callable[..., torch.Tensor],
+    make_batch: Callable[..., dict],
+) -> None:
+    """Changing SD's K / V changes frames with SD polylines and leaves HD-only frames untouched."""
+    model = build_model(small_config)
+    present = torch.tensor([[True, False, False, False], [False, True, False, False]])
+    batch = make_batch(small_config, present, seed=23)
+    x = bev_tokens(small_config, 2, seed=5)
+    with torch.no_grad():
+        ref = model(x, batch).x
+        model.cross_attention.k_proj["sd"].weight.mul_(-1.5)
+        model.cross_attention.v_proj["sd"].weight.mul_(2.0)
+        got = model(x, batch).x
+    torch.testing.assert_close(got[0], ref[0], rtol=0, atol=0)
+    assert not torch.allclose(got[1], ref[1])
+
+
+def _independence_error(model: UMPE, x: torch.Tensor, batch: dict) -> float:
+    """max_i |f(batch)_i - f(frame i alone)| in the model's current mode."""
+    with torch.no_grad():
+        together = model(x, batch).x
+        worst = 0.0
+        for i in range(x.shape[0]):
+            alone = model(x[i:i + 1], {k: v[i:i + 1] for k, v in batch.items()}).x[0]
+            worst = max(worst, float((alone - together[i]).abs().max()))
+    return worst
+
+
+@pytest.mark.parametrize("norm", ["group", "frozen_bn"])
+def test_frames_are_independent_in_train_mode(
+    norm: str,
+    build_model: Callable[..., UMPE],
+    bev_tokens: Callable[..., torch.Tensor],
+    make_batch: Callable[..., dict],
+    all_subsets: Callable[[], torch.Tensor],
+) -> None:
+    """In train mode a frame's output is its own: no batch statistics anywhere (dropout 0, the only
+    randomness), whatever the other frames hold and whichever rasters share the backbone's batch."""
+    cfg = UMPEConfig.small(raster_norm=norm)
+    model = build_model(cfg).train()
+    present = all_subsets()
+    n_valid = [0 if k % 5 == 0 else 1 + k % 6 for k in range(16)]  # zero-polyline frames mixed in
+    batch = make_batch(cfg, present, seed=24, n_valid=n_valid)
+    x = bev_tokens(cfg, 16, seed=6)
+    assert _independence_error(model, x, batch) < 1e-5
+    # Deterministic given its inputs (SourceDropout lives in the data path, not in forward).
+    with torch.no_grad():
+        torch.testing.assert_close(model(x, batch).x, model(x, batch).x, rtol=0, atol=0)
+
+
+def test_batch_statistics_would_couple_frames(
+    build_model: Callable[..., UMPE],
+    bev_tokens: Callable[..., torch.Tensor],
+    make_batch: Callable[..., dict],
+) -> None:
+    """The independence check catches coupling: the same model with plain BatchNorm2d fails it."""
+    cfg = UMPEConfig.small()
+    model = build_model(cfg).train()
+    backbone = model.raster_encoder.backbone
+    for name, module in list(backbone.named_modules()):
+        for child_name, child in list(module.named_children()):
+            if isinstance(child, torch.nn.GroupNorm):
+                setattr(module, child_name, torch.nn.BatchNorm2d(child.num_channels))
+    present = torch.ones(4, 4, dtype=torch.bool)
+    batch = make_batch(cfg, present, seed=25)
+    x = bev_tokens(cfg, 4, seed=7)
+    assert _independence_error(model, x, batch) > 1e-3
+
+
+def test_frozen_batch_norm_keeps_its_statistics(
+    build_model: Callable[..., UMPE],
+    bev_tokens: Callable[..., torch.Tensor],
+    make_batch: Callable[..., dict],
+) -> None:
+    from priorkit.model.resnet import FrozenBatchNorm2d
+
+    cfg = UMPEConfig.small(raster_norm="frozen_bn")
+    model = build_model(cfg).train()
+    norms = [m for m in model.modules() if isinstance(m, FrozenBatchNorm2d)]
+    assert len(norms) == 20  # stem + 4 stages x 2 blocks x 2 + 3 downsample projections
+    before = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
+    out = model(bev_tokens(cfg, 2), make_batch(cfg, torch.ones(2, 4, dtype=torch.bool), seed=26))
+    out.x.mean().backward()
+    after = {k: v for k, v in model.state_dict().items() if "running" in k}
+    assert before.keys() == after.keys() and len(before) == 40
+    for key in before:
+        torch.testing.assert_close(after[key], before[key], rtol=0, atol=0)
+    assert all(m.weight.grad is not None for m in norms)
+    with pytest.raises(ValueError, match="raster_norm"):
+        UMPEConfig(raster_norm="batch")
