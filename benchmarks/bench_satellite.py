@@ -6,7 +6,7 @@ Both paths run in one process on one core (OpenCV limited to one thread), from d
 memory (the LRU is warmed by a first pass), and both encode the canvas the same way. Each is timed over
 ``--repeats`` passes; the best pass is the headline figure (the median is printed beside it):
 
-- priorkit: ``SatellitePrior.extract`` (corner range + margin, one ``cv2.warpAffine``).
+- priorkit: ``SatelliteRenderer.extract`` (corner range + margin, one ``cv2.warpAffine``).
 - baseline "naive-pil-rotate": stitch the 3 x 3 block of tiles around the ego's tile, rotate the whole
   mosaic with PIL about the ego, crop the window's box, resize to the canvas, encode.
 
@@ -34,7 +34,7 @@ from priorkit.fetch import plan_tiles  # noqa: E402
 from priorkit.geometry.projection import av2_city_crs  # noqa: E402
 from priorkit.geometry.tiles import choose_zoom, lonlat_to_global_px  # noqa: E402
 from priorkit.priors.base import Pose  # noqa: E402
-from priorkit.priors.satellite import SatellitePrior  # noqa: E402
+from priorkit.priors.satellite import SatelliteRenderer  # noqa: E402
 from priorkit.sources.tiles import TileCache, decode_tile, parse_tile_source  # noqa: E402
 
 
@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> dict:
             needed.update((z, tx + i, ty + j) for i in (-1, 0, 1) for j in (-1, 0, 1))
         for k, t in enumerate(sorted(needed)):
             cache.put(*t, _texture(k, args.tile))
-        prior = SatellitePrior(cfg, window, crs, cache_dir, lru_tiles=max(64, len(needed) + 8))
+        prior = SatelliteRenderer(cfg, window, crs, cache_dir, lru_tiles=max(64, len(needed) + 8))
         for p in poses:  # warm the decoded-tile LRU
             prior.extract(p)
         fast_runs = []

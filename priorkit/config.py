@@ -37,6 +37,11 @@ __all__ = [
 ]
 
 
+#: The default longest polyline of a vector prior before resampling, metres (see ``docs/schema.md``:
+#: measured so that an 11-point polyline stays within one pixel, 0.3 m, of its source on real maps).
+DEFAULT_MAX_POLYLINE_LENGTH_M = 10.0
+
+
 @dataclass(frozen=True)
 class EgoWindow:
     """The ego-centric bird's-eye window every prior is cropped to.
@@ -46,12 +51,17 @@ class EgoWindow:
     ``width_px = width_m / resolution_m`` columns; forward is up and left is left, so pixel (row r, col c)
     covers the square centred at ``x = length_m/2 - (r + 0.5)·res``, ``y = width_m/2 - (c + 0.5)·res``.
     This is the only place where the window's numbers are spelled.
+
+    ``max_polyline_length_m``: every clipped piece of a vector prior is cut into parts no longer than
+    this before it is resampled to ``points_per_polyline`` points, so that a resampled polyline keeps its
+    source's shape (``inf``: never cut; one polyline per clipped piece, as in priorkit 0.1).
     """
 
     length_m: float = 60.0
     width_m: float = 30.0
     resolution_m: float = 0.3
     points_per_polyline: int = 11
+    max_polyline_length_m: float = DEFAULT_MAX_POLYLINE_LENGTH_M
 
     def __post_init__(self) -> None:
         for name in ("length_m", "width_m", "resolution_m"):
@@ -65,6 +75,11 @@ class EgoWindow:
                     f"[window] {name} = {getattr(self, name)} is not a whole number of pixels of "
                     f"resolution_m = {self.resolution_m}; choose values whose ratio is an integer"
                 )
+        m = self.max_polyline_length_m
+        if not (isinstance(m, (int, float)) and not isinstance(m, bool) and not math.isnan(m) and m > 0):
+            raise ConfigError(
+                f"[window] max_polyline_length_m must be a positive number of metres (or inf), got {m!r}"
+            )
         if not (isinstance(self.points_per_polyline, int) and self.points_per_polyline >= 2):
             raise ConfigError(
                 f"[window] points_per_polyline must be an integer >= 2, got {self.points_per_polyline!r}"
@@ -129,6 +144,7 @@ class EgoWindow:
             "width_m": self.width_m,
             "resolution_m": self.resolution_m,
             "points_per_polyline": self.points_per_polyline,
+            "max_polyline_length_m": self.max_polyline_length_m if math.isfinite(self.max_polyline_length_m) else None,
             "height_px": self.height_px,
             "width_px": self.width_px,
             "frame": "ego: x forward, y left, z up; canvas row 0 = front, col 0 = left",

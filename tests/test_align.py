@@ -11,7 +11,7 @@ import pytest
 
 from priorkit.align import AlignError, estimate_offset
 from priorkit.sources.av2 import read_av2_log
-from priorkit.sources.hd_map import load_hd_map
+from priorkit.sources.hd_loader import load_hd_map
 from priorkit.sources.osm import OsmRoads, project_roads, read_osm_roads
 
 DATA = Path(__file__).resolve().parents[1] / "examples/pittsburgh/data"

@@ -259,7 +259,7 @@ def test_a_real_frame_at_the_archive_crop_has_no_hd_prior(tmp_path):
     import pyarrow.feather as feather
 
     from priorkit.sources.av2 import read_av2_log
-    from priorkit.sources.hd_map import load_hd_map
+    from priorkit.sources.hd_loader import load_hd_map
 
     log = tmp_path / LOG.name
     shutil.copytree(LOG, log)

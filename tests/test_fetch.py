@@ -20,7 +20,7 @@ from priorkit.config import EgoWindow, SatelliteConfig  # noqa: E402
 from priorkit.errors import AuthError, ConfigError  # noqa: E402
 from priorkit.fetch import FetchReport, TilePlan, fetch_tiles, plan_tiles  # noqa: E402
 from priorkit.geometry.projection import av2_city_crs  # noqa: E402
-from priorkit.priors.satellite import SatellitePrior  # noqa: E402
+from priorkit.priors.satellite import SatelliteRenderer  # noqa: E402
 from priorkit.priors.base import Absent, EncodedImage, Pose  # noqa: E402
 from priorkit.sources.tiles import TileCache, parse_tile_source  # noqa: E402
 
@@ -307,7 +307,7 @@ def test_the_token_never_leaks(tmp_path, caplog):
     report = fetch_tiles(dead, plan_tiles(dead, WINDOW, CRS, *_poses(1), tmp_path), tmp_path, FAKE, **FAST)
     assert report.failed and "connection" in report.failed[0][1]
     texts += [repr(report), str(report.to_json())]
-    prior = SatellitePrior(cfg, WINDOW, CRS, tmp_path)
+    prior = SatelliteRenderer(cfg, WINDOW, CRS, tmp_path)
     x, y, yaw = _poses(1)
     out = prior.extract(Pose(0, 0, float(x[0]), float(y[0]), float(yaw[0]), 0.0, 40.44))
     assert isinstance(out, (EncodedImage, Absent))

@@ -23,6 +23,8 @@ __all__ = [
     "clip_polylines_to_box",
     "resample_pieces",
     "piece_lengths",
+    "split_by_length",
+    "resample_split",
 ]
 
 #: Pieces shorter than this (metres) are dropped: a line that only touches the window has no extent in it.
@@ -212,3 +214,82 @@ def resample_pieces(coords: np.ndarray, offsets: np.ndarray, n_points: int) -> n
     out[:, 0] = coords[offsets[:-1]]
     out[:, -1] = coords[offsets[1:] - 1]
     return out
+
+
+def split_by_length(coords: np.ndarray, offsets: np.ndarray, max_length_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cut every polyline into the fewest parts of equal arc length that are at most ``max_length_m`` long.
+
+    A polyline of length L becomes ``n = max(1, ceil(L / max_length_m))`` consecutive sub-polylines; each
+    keeps every source vertex that falls inside it, and consecutive parts share their cut point, so the
+    parts together trace exactly the source. ``max_length_m = inf`` returns the input unchanged.
+
+    Args:
+        coords: [V, 2] float coordinates; offsets: [K + 1] int64 offsets, every polyline >= 2 vertices.
+        max_length_m: the longest part, metres (> 0).
+
+    Returns:
+        (coords [V', 2] float64, offsets [K' + 1] int64, source [K'] int64: the polyline each part came
+        from, ascending).
+    """
+    coords = np.asarray(coords, dtype=np.float64)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    k = offsets.shape[0] - 1
+    identity = np.arange(k, dtype=np.int64)
+    if k == 0 or not np.isfinite(max_length_m):
+        return coords, offsets, identity
+    lengths = piece_lengths(coords, offsets)
+    n = np.maximum(1, np.ceil(lengths / max_length_m - 1e-9)).astype(np.int64)
+    if (n == 1).all():
+        return coords, offsets, identity
+    counts = np.diff(offsets)
+    piece_of_vertex = np.repeat(identity, counts)
+    # Arc length of each vertex from its polyline's start (joins between polylines zeroed).
+    seg = np.linalg.norm(np.diff(coords, axis=0), axis=1)
+    ends = offsets[1:-1] - 1
+    seg[ends[(ends >= 0) & (ends < seg.shape[0])]] = 0.0
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s_vertex = cum - cum[offsets[:-1]][piece_of_vertex]
+    # Cuts: polyline k is cut at j·L_k/n_k, j = 1 .. n_k - 1.
+    cuts_per_piece = n - 1
+    cut_piece = np.repeat(identity, cuts_per_piece)
+    cut_rank = np.arange(cut_piece.shape[0]) - np.repeat(np.cumsum(cuts_per_piece) - cuts_per_piece, cuts_per_piece) + 1
+    s_cut = cut_rank * (lengths[cut_piece] / n[cut_piece])
+    target = cum[offsets[:-1]][cut_piece] + s_cut
+    i = np.searchsorted(cum, target, side="right") - 1
+    i = np.clip(i, offsets[:-1][cut_piece], offsets[1:][cut_piece] - 2)
+    seg_len = cum[i + 1] - cum[i]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.clip(np.where(seg_len > 0, (target - cum[i]) / seg_len, 0.0), 0.0, 1.0)
+    cut_xy = coords[i] + t[:, None] * (coords[i + 1] - coords[i])
+    # Part of each vertex: its polyline's first part + the cuts of its polyline at or before it.
+    first_part = np.concatenate([[0], np.cumsum(n)[:-1]])
+    cut_start = np.concatenate([[0], np.cumsum(cuts_per_piece)[:-1]])
+    # Cuts of one polyline are ascending in s, so count them per vertex with one searchsorted on a key
+    # that orders polylines first (a polyline's span is below `stride`).
+    stride = float(lengths.max()) + 1.0
+    cut_key = cut_piece * stride + s_cut
+    vertex_key = piece_of_vertex * stride + s_vertex
+    before = np.searchsorted(cut_key, vertex_key, side="right") - cut_start[piece_of_vertex]
+    vertex_part = first_part[piece_of_vertex] + before
+    cut_part_end = first_part[cut_piece] + cut_rank - 1
+    # Each cut point closes one part (kind 2) and opens the next (kind 0); vertices are kind 1.
+    part = np.concatenate([vertex_part, cut_part_end, cut_part_end + 1])
+    s_all = np.concatenate([s_vertex, s_cut, s_cut])
+    kind = np.concatenate([np.ones_like(vertex_part), np.full_like(cut_part_end, 2), np.zeros_like(cut_part_end)])
+    xy = np.concatenate([coords, cut_xy, cut_xy])
+    order = np.lexsort((kind, s_all, part))
+    n_parts = int(n.sum())
+    out_offsets = np.concatenate([[0], np.cumsum(np.bincount(part, minlength=n_parts))]).astype(np.int64)
+    return xy[order], out_offsets, np.repeat(identity, n)
+
+
+def resample_split(
+    coords: np.ndarray, offsets: np.ndarray, n_points: int, max_length_m: float = float("inf")
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`split_by_length` then :func:`resample_pieces`: every part as exactly ``n_points`` points.
+
+    Returns:
+        (points [K', n_points, 2] float64, source [K'] int64: the input polyline of each part).
+    """
+    parts, part_offsets, source = split_by_length(coords, offsets, max_length_m)
+    return resample_pieces(parts, part_offsets, n_points), source

@@ -1,4 +1,12 @@
-"""What every prior returns: a value, or :class:`Absent` with the reason. Pure data, no I/O.
+"""The one interface every prior implements, and what priors return. Pure data, no I/O.
+
+A prior is a :class:`Prior` subclass in ``priorkit/priors/`` named by the :class:`FrameRecord` field it
+fills (``hd``, ``sd``, ``satellite``, ``sd_raster``, ``gt``). Per log it is built once from its source
+(:meth:`Prior.for_log`: parse, project, index), describes that source for the shard metadata
+(:meth:`Prior.describe`), and extracts a whole shard's frames at once (:meth:`Prior.extract`), returning
+each frame's value or :class:`Absent` with the reason. The per-log extractor is a loop over the
+registered priors (:data:`priorkit.priors.PRIORS`); adding a prior is one new module and one registry
+line.
 
 A prior that could not be had (outside the source's coverage, no tile, no HD map, source not configured)
 is absent, never filled with zeros and called present.
@@ -6,11 +14,31 @@ is absent, never filled with zeros and called present.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import abc
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, TypeVar
 
 import numpy as np
 
-__all__ = ["Absent", "Pose", "VectorPrior", "ElementSet", "EncodedImage", "NOT_CONFIGURED", "PRIOR_NAMES"]
+from priorkit.geometry.pose import Pose
+
+if TYPE_CHECKING:
+    from priorkit.config import RunConfig
+    from priorkit.sources.logs import LogFrames
+
+__all__ = [
+    "Absent",
+    "Pose",
+    "VectorPrior",
+    "ElementSet",
+    "EncodedImage",
+    "NOT_CONFIGURED",
+    "PRIOR_NAMES",
+    "LogContext",
+    "Prior",
+]
+
+_T = TypeVar("_T")
 
 #: The priors in the paper's order, wherever an order is needed (``present`` [B, 4] follows it).
 PRIOR_NAMES: tuple[str, ...] = ("hd", "sd", "satellite", "sd_raster")
@@ -27,33 +55,19 @@ class Absent:
 
 
 @dataclass(frozen=True)
-class Pose:
-    """One frame's ego pose in its log's metric CRS (and in WGS84).
-
-    ``x_m``, ``y_m``: ego position in the log CRS, metres; ``yaw_rad``: counter-clockwise from the CRS's
-    +x axis; ``lon_deg``, ``lat_deg``: the same position in WGS84.
-    """
-
-    frame_index: int
-    timestamp_ns: int
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    lon_deg: float
-    lat_deg: float
-
-
-@dataclass(frozen=True)
 class VectorPrior:
     """Resampled polylines in the ego frame.
 
     ``points``: [N, P, 2] float32 metres (x forward, y left), P = ``EgoWindow.points_per_polyline``.
     ``classes``: [N] int8 class index (SD classes for the SD prior, map-element classes for the HD prior).
-    N may be 0: the prior is present and the window holds nothing.
+    N may be 0: the prior is present and the window holds nothing. ``offset``: the rigid perturbation
+    (x_m, y_m, theta_rad) in the ego frame that was applied to the prior (the HD prior's ``hd_offset``),
+    None when none was.
     """
 
     points: np.ndarray
     classes: np.ndarray
+    offset: tuple[float, float, float] | None = None
 
     @property
     def count(self) -> int:
@@ -86,3 +100,58 @@ class EncodedImage:
 
     data: bytes
     encoding: str
+
+
+@dataclass
+class LogContext:
+    """What the priors of one log are built from: the run's config, the log's frames, shared sources.
+
+    Priors that read one source (the SD vector and SD raster priors read the OSM roads; the HD prior and
+    the ground truth read the HD map) get it through :meth:`shared`, so that it is parsed, projected and
+    indexed once per log, however many priors use it.
+    """
+
+    config: "RunConfig"
+    frames: "LogFrames"
+    _shared: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def shared(self, key: str, build: Callable[[], _T]) -> _T:
+        """The log's shared object ``key``, built by ``build()`` on first use."""
+        if key not in self._shared:
+            self._shared[key] = build()
+        return self._shared[key]
+
+
+class Prior(abc.ABC):
+    """One prior of one log (or the ground truth): built once per log, extracted a shard at a time.
+
+    ``name``: the :class:`~priorkit.shards.schema.FrameRecord` field it fills, also its key in the shard
+    metadata's ``sources``. ``described_by``: the name of another prior whose metadata entry also
+    describes this one (the SD raster is drawn from the SD vector prior's source), else None.
+    """
+
+    name: ClassVar[str]
+    described_by: ClassVar[str | None] = None
+
+    @staticmethod
+    @abc.abstractmethod
+    def configured(config: "RunConfig") -> bool:
+        """Whether the run's config asks for this prior (its section is present)."""
+
+    @classmethod
+    @abc.abstractmethod
+    def for_log(cls, context: LogContext) -> "Prior":
+        """Parse, project and index the prior's source for one log.
+
+        Raises:
+            PriorkitError: a source file is missing or malformed (the message names it).
+        """
+
+    @abc.abstractmethod
+    def describe(self) -> dict[str, Any] | None:
+        """The JSON-able shard metadata about this prior's source (None: it adds no entry of its own)."""
+
+    @abc.abstractmethod
+    def extract(self, positions: np.ndarray) -> list[Any]:
+        """Each value of the frames at ``positions`` [F] (positions in the log's frame arrays), or
+        :class:`Absent` with the reason; a list of F, in the order of ``positions``."""

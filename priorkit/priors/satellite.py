@@ -14,7 +14,9 @@ Per frame (the design's Satellite convention):
    H x W canvas. Decoded tiles are kept in an LRU cache across frames.
 5. The canvas is encoded as JPEG (``jpeg_quality``) or PNG.
 
-Pure given its tile reader: no I/O besides reading cached tiles.
+Pure given its tile reader: no I/O besides reading cached tiles. :class:`SatellitePrior` is the prior of
+one log (the :class:`~priorkit.priors.base.Prior` interface: step 1 for a whole shard's frames in one
+projection call, steps 2-5 per frame); :class:`SatelliteRenderer` does steps 2-5 for one pose at a time.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 from priorkit.config import EgoWindow, SatelliteConfig
 from priorkit.geometry.projection import LogCRS
 from priorkit.geometry.tiles import MAX_LAT_DEG, canvas_corners_uv, choose_zoom, tiles_in_range
-from priorkit.priors.base import Absent, EncodedImage, Pose
+from priorkit.priors.base import Absent, EncodedImage, LogContext, Pose, Prior
 from priorkit.sources.tiles import (
     MISSING,
     NOT_FOUND,
@@ -41,7 +43,7 @@ from priorkit.sources.tiles import (
     parse_tile_source,
 )
 
-__all__ = ["SatellitePrior", "frame_corners_lonlat", "frame_zoom", "ZOOM_RULE"]
+__all__ = ["SatellitePrior", "SatelliteRenderer", "frame_corners_lonlat", "frame_zoom", "log_zooms", "ZOOM_RULE"]
 
 #: How the zoom is chosen, as recorded in shard metadata.
 ZOOM_RULE = (
@@ -80,10 +82,18 @@ def frame_zoom(window: EgoWindow, tile_size_px: int, corner_lat_deg: np.ndarray)
     return choose_zoom(float(np.mean(corner_lat_deg)), window.resolution_m, tile_size_px)
 
 
-class SatellitePrior:
+def log_zooms(window: EgoWindow, tile_size_px: int, lon_deg: np.ndarray, lat_deg: np.ndarray) -> list[int]:
+    """The zooms the satellite prior uses over a log's frames (the design's rule at each frame's latitude).
+
+    ``lon_deg``, ``lat_deg``: [F, 4] window corners (:func:`frame_corners_lonlat`).
+    """
+    return sorted({frame_zoom(window, tile_size_px, row) for row in lat_deg if abs(row.mean()) < MAX_LAT_DEG - 0.01})
+
+
+class SatelliteRenderer:
     """Cuts each frame's ego window out of cached raster tiles (see the module docstring).
 
-    Build it with :meth:`for_log`; it is picklable (a worker reopens its tile reader; the LRUs start
+    Build it with :meth:`from_config`; it is picklable (a worker reopens its tile reader; the LRUs start
     empty). Not thread-safe: use one instance per worker thread or process. ``interpolation``: an OpenCV flag (``cv2.INTER_LINEAR`` by default; tests use
     ``cv2.INTER_NEAREST``). ``lru_tiles``: decoded tiles kept across frames.
     """
@@ -134,8 +144,8 @@ class SatellitePrior:
         return state
 
     @classmethod
-    def for_log(cls, cfg: SatelliteConfig, window: EgoWindow, crs: LogCRS, cache_dir: Path) -> "SatellitePrior":
-        """The satellite prior of one log.
+    def from_config(cls, cfg: SatelliteConfig, window: EgoWindow, crs: LogCRS, cache_dir: Path) -> "SatelliteRenderer":
+        """The satellite renderer of one log's CRS.
 
         ``cfg.tiles`` names the source; HTTP sources are read from ``cache_dir`` (filled by
         ``priorkit fetch``), MBTiles / folder sources from their file. Never opens a network connection.
@@ -157,8 +167,8 @@ class SatellitePrior:
         if isinstance(got, (bytes, bytearray)):
             try:
                 value: np.ndarray | str = decode_tile(bytes(got), self.spec.tile_size_px, f"tile {key}")
-            except NotAnImageError:
-                value = REASON_UNDECODABLE
+            except NotAnImageError as exc:  # incl. a header declaring another size: rejected before decoding
+                value = exc.reason
         else:
             value = got
         lru[key] = value
@@ -197,11 +207,15 @@ class SatellitePrior:
         return out if isinstance(out, Absent) else np.ascontiguousarray(out[..., ::-1])
 
     def _render_bgr(self, pose: Pose) -> np.ndarray | Absent:
-        # The per-frame hot path: the same math as geometry.tiles (lonlat_to_global_px, tile_range with
-        # a 1 px margin, affine_fit), inlined on four points to keep Python overhead low.
         c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
         px, py = self._px, self._py
         lon, lat = self.crs.to_lonlat(pose.x_m + c * px - s * py, pose.y_m + s * px + c * py)
+        return self._render_corners_bgr(np.asarray(lon), np.asarray(lat))
+
+    def _render_corners_bgr(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray | Absent:
+        """The canvas (BGR) of the window whose corners are at ``lon``, ``lat`` [4] (WGS84 degrees)."""
+        # The per-frame hot path: the same math as geometry.tiles (lonlat_to_global_px, tile_range with
+        # a 1 px margin, affine_fit), inlined on four points to keep Python overhead low.
         la = lat.tolist()
         lat_mean = (la[0] + la[1] + la[2] + la[3]) / 4.0
         if not abs(lat_mean) < MAX_LAT_DEG - 0.01:
@@ -234,6 +248,18 @@ class SatellitePrior:
             src, m, self._size, flags=self.interpolation | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
         )
 
+    def encode(self, img_bgr: np.ndarray) -> EncodedImage:
+        """Encode a BGR canvas as the configured JPEG / PNG."""
+        ok, buf = cv2.imencode(self._ext, img_bgr, self._params)
+        if not ok:  # pragma: no cover - OpenCV encodes any uint8 BGR image
+            raise RuntimeError("OpenCV failed to encode the satellite canvas")
+        return EncodedImage(data=buf.tobytes(), encoding=self.cfg.encoding)
+
+    def extract_corners(self, lon: np.ndarray, lat: np.ndarray) -> EncodedImage | Absent:
+        """The prior of the window whose corners are at ``lon``, ``lat`` [4] (WGS84 degrees)."""
+        img = self._render_corners_bgr(lon, lat)
+        return img if isinstance(img, Absent) else self.encode(img)
+
     def extract(self, pose: Pose) -> EncodedImage | Absent:
         """The frame's satellite prior: an encoded H x W x 3 RGB image, or :class:`Absent` with the reason.
 
@@ -245,12 +271,7 @@ class SatellitePrior:
             CacheError: a cached tile fails its sha256 check.
         """
         img = self._render_bgr(pose)
-        if isinstance(img, Absent):
-            return img
-        ok, buf = cv2.imencode(self._ext, img, self._params)
-        if not ok:  # pragma: no cover - OpenCV encodes any uint8 BGR image
-            raise RuntimeError("OpenCV failed to encode the satellite canvas")
-        return EncodedImage(data=buf.tobytes(), encoding=self.cfg.encoding)
+        return img if isinstance(img, Absent) else self.encode(img)
 
     def describe(self) -> dict[str, Any]:
         """JSON-able description for shard metadata: provider, tileset, tile size, zooms, attribution.
@@ -278,3 +299,43 @@ class SatellitePrior:
             }
         )
         return d
+
+
+class SatellitePrior(Prior):
+    """The satellite prior of one log: a :class:`SatelliteRenderer` over the log's frames.
+
+    The shard metadata lists the zooms of the whole log (not those one worker's shards used), so it does
+    not depend on the number of workers.
+    """
+
+    name = "satellite"
+
+    def __init__(self, renderer: SatelliteRenderer, lon_deg: np.ndarray, lat_deg: np.ndarray, zooms: list[int]):
+        self.renderer = renderer
+        self.lon_deg = lon_deg
+        self.lat_deg = lat_deg
+        self.zooms = zooms
+
+    @staticmethod
+    def configured(config: Any) -> bool:
+        return config.satellite is not None
+
+    @classmethod
+    def for_log(cls, context: LogContext) -> "SatellitePrior":
+        """Open the tile source and place every frame's window corners (WGS84), once per log.
+
+        Raises:
+            ConfigError: ``[satellite] tiles`` is not a valid source, or a local source's file is missing.
+        """
+        config, frames = context.config, context.frames
+        renderer = SatelliteRenderer.from_config(config.satellite, config.window, frames.crs, config.cache.dir)
+        lon, lat = frame_corners_lonlat(config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
+        return cls(renderer, lon, lat, log_zooms(config.window, config.satellite.tile_size_px, lon, lat))
+
+    def describe(self) -> dict[str, Any]:
+        return {**self.renderer.describe(), "zooms": self.zooms}
+
+    def extract(self, positions: np.ndarray) -> list[EncodedImage | Absent]:
+        """Each frame's encoded canvas or :class:`Absent` (see :meth:`SatelliteRenderer.extract`)."""
+        r = self.renderer
+        return [r.extract_corners(self.lon_deg[i], self.lat_deg[i]) for i in np.asarray(positions, dtype=np.int64).tolist()]

@@ -10,16 +10,17 @@ from __future__ import annotations
 
 import struct
 import zlib
+from typing import Any
 
 import cv2
 import numpy as np
 
-from priorkit.config import EgoWindow
-from priorkit.priors.base import EncodedImage
-from priorkit.priors.sd_vector import EgoSegments
+from priorkit.config import EgoWindow, RunConfig
+from priorkit.priors.base import Absent, EncodedImage, LogContext, Prior
+from priorkit.priors.sd_vector import EgoSegments, SdSource
 from priorkit.schemas import SD_BACKGROUND_RGB, SD_DRAW_ORDER, SD_PALETTE_RGB
 
-__all__ = ["draw_sd_index", "draw_sd_raster", "encode_sd_raster", "encode_png", "encode_png_indexed", "line_thickness_px"]
+__all__ = ["SdRasterPrior", "draw_sd_index", "draw_sd_raster", "encode_sd_raster", "encode_png", "encode_png_indexed", "line_thickness_px"]
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: Index 0 is the background, index c + 1 SD class c.
@@ -145,3 +146,41 @@ def encode_png(rgb: np.ndarray, level: int = 1) -> EncodedImage:
         + _png_chunk(b"IEND", b"")
     )
     return EncodedImage(data=data, encoding="png")
+
+
+class SdRasterPrior(Prior):
+    """The SD raster prior of one log: its SD roads drawn on the window's canvas, a palette PNG per frame.
+
+    Reads the same :class:`~priorkit.priors.sd_vector.SdSource` as the SD vector prior (its metadata is
+    that prior's entry, so it adds none of its own).
+    """
+
+    name = "sd_raster"
+    described_by = "sd"
+
+    def __init__(self, source: SdSource, line_width_m: float, antialias: bool):
+        self.source = source
+        self.line_width_m = line_width_m
+        self.antialias = antialias
+
+    @staticmethod
+    def configured(config: RunConfig) -> bool:
+        return config.sd is not None
+
+    @classmethod
+    def for_log(cls, context: LogContext) -> "SdRasterPrior":
+        sd = context.config.sd
+        return cls(SdSource.for_log(context), sd.line_width_m, sd.antialias)
+
+    def describe(self) -> None:
+        return None
+
+    def extract(self, positions: np.ndarray) -> list[EncodedImage | Absent]:
+        """Each frame's encoded PNG (H x W, palette or RGB), or :class:`Absent`."""
+        src = self.source
+        out: list[Any] = src.absent(len(positions))
+        inside, batch = src.segments(positions)
+        if batch is not None:
+            for k, j in enumerate(inside.tolist()):
+                out[j] = encode_sd_raster(batch.of_frame(k), src.window, self.line_width_m, self.antialias)
+        return out

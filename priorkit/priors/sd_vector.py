@@ -5,20 +5,28 @@ and one bulk index query give every frame's candidate chunks; per frame, :func:`
 those segments rigidly into the ego frame, and :func:`sd_vector_prior` clips them to the window and
 resamples every piece to P points. :func:`batch_segments` and :func:`sd_vector_priors` do the same for
 a whole shard's frames in one set of array operations (the pipeline's path): the per-frame cost is then
-a slice, not dozens of small NumPy calls.
+a slice, not dozens of small NumPy calls. Every clipped piece is cut into parts no longer than the
+window's ``max_polyline_length_m`` before it is resampled, so an 11-point polyline keeps its shape.
+
+:class:`SdSource` is the log's roads as both SD priors use them (built once per log and shared through
+the :class:`~priorkit.priors.base.LogContext`); :class:`SdVectorPrior` is the prior.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from priorkit.config import EgoWindow
-from priorkit.geometry.polylines import clip_segments_to_box, resample_pieces
+from priorkit.config import EgoWindow, RunConfig
+from priorkit.geometry.polylines import clip_segments_to_box, resample_split
 from priorkit.geometry.projection import LogCRS
-from priorkit.priors.base import Pose, VectorPrior
+from priorkit.priors.base import Absent, LogContext, Pose, Prior, VectorPrior
+from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import RoadNetwork
+from priorkit.sources.osm_log import osm_roads_for_log, projected_roads
 
 __all__ = [
     "EgoSegments",
@@ -30,9 +38,13 @@ __all__ = [
     "sd_vector_prior",
     "sd_vector_priors",
     "OUTSIDE_COVERAGE",
+    "SdSource",
+    "SdVectorPrior",
 ]
 
 OUTSIDE_COVERAGE = "outside OSM coverage"
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -111,9 +123,9 @@ def sd_vector_prior(segments: EgoSegments, window: EgoWindow, way_sd_class: np.n
     p = window.points_per_polyline
     if pieces.count == 0:
         return VectorPrior(points=np.zeros((0, p, 2), np.float32), classes=np.zeros(0, np.int8))
-    points = resample_pieces(pieces.coords, pieces.offsets, p).astype(np.float32)
-    classes = np.asarray(way_sd_class, dtype=np.int8)[pieces.parent]
-    return VectorPrior(points=points, classes=classes)
+    points, source = resample_split(pieces.coords, pieces.offsets, p, window.max_polyline_length_m)
+    classes = np.asarray(way_sd_class, dtype=np.int8)[pieces.parent[source]]
+    return VectorPrior(points=points.astype(np.float32), classes=classes)
 
 
 @dataclass(frozen=True)
@@ -185,9 +197,11 @@ def sd_vector_priors(batch: BatchSegments, window: EgoWindow, way_sd_class: np.n
     pieces = clip_segments_to_box(s.p0, s.p1, s.segment_id, parent, window.half_length_m, window.half_width_m)
     p = window.points_per_polyline
     if pieces.count:
-        points = resample_pieces(pieces.coords, pieces.offsets, p).astype(np.float32)
-        classes = np.asarray(way_sd_class, dtype=np.int8)[pieces.parent % stride]
-        piece_frame = pieces.parent // stride
+        points, source = resample_split(pieces.coords, pieces.offsets, p, window.max_polyline_length_m)
+        points = points.astype(np.float32)
+        parent = pieces.parent[source]
+        classes = np.asarray(way_sd_class, dtype=np.int8)[parent % stride]
+        piece_frame = parent // stride
     else:
         points = np.zeros((0, p, 2), np.float32)
         classes = np.zeros(0, np.int8)
@@ -196,3 +210,108 @@ def sd_vector_priors(batch: BatchSegments, window: EgoWindow, way_sd_class: np.n
     return [
         VectorPrior(points=points[a:b], classes=classes[a:b]) for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist())
     ]
+
+
+@dataclass
+class SdSource:
+    """A log's OSM roads as the SD priors read them, built once per log (:meth:`for_log`).
+
+    ``network``: the roads in the log's CRS (None where SD is absent for the whole log, with ``reason``);
+    ``covered`` [F_log]: whether each frame's window lies inside the extract's coverage;
+    ``chunk_offsets`` [F_log + 1] / ``chunks``: each frame's candidate index chunks (one bulk query, the
+    window grown by half a line width and a pixel so a road just outside still paints its edge);
+    ``description``: the shard metadata about the source.
+    """
+
+    frames: LogFrames
+    window: EgoWindow
+    network: RoadNetwork | None
+    reason: str | None
+    covered: np.ndarray
+    chunk_offsets: np.ndarray
+    chunks: np.ndarray
+    description: dict[str, Any]
+    _last: list = field(default_factory=lambda: [None], repr=False)
+
+    @classmethod
+    def for_log(cls, context: LogContext) -> "SdSource":
+        """The log's SD source, shared by every SD prior of the log."""
+        return context.shared("sd", lambda: cls._build(context.config, context.frames))
+
+    @classmethod
+    def _build(cls, config: RunConfig, frames: LogFrames) -> "SdSource":
+        window, sd = config.window, config.sd
+        n = len(frames)
+        roads, reason = osm_roads_for_log(config, frames)
+        if roads is None:
+            empty = np.zeros(0, dtype=np.int64)
+            return cls(frames, window, None, reason, np.zeros(n, bool), np.zeros(n + 1, np.int64), empty,
+                       {"kind": "absent", "reason": reason})
+        network = projected_roads(roads, frames.crs)
+        covered = sd_coverage(roads.bounds_lonlat, window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
+        if not covered.any():
+            log.warning(
+                "log %s: none of its %d frames lies inside the OSM extract %s (bounds %s); its SD priors are "
+                "absent. Check the extract, and that the log's lat/lon are not swapped",
+                frames.log_id, n, roads.path.name, [round(b, 5) for b in roads.bounds_lonlat],
+            )
+        margin_m = sd.line_width_m / 2.0 + window.resolution_m
+        corners = window_corners_world(window, frames.x_m, frames.y_m, frames.yaw_rad, margin_m=margin_m)
+        offsets, chunks = network.query_windows(corners)
+        description: dict[str, Any] = {**roads.describe(), "line_width_m": sd.line_width_m, "antialias": sd.antialias}
+        if sd.overpass is not None:
+            description["endpoint"] = sd.overpass.split("?", 1)[0]  # never a key in a query
+        return cls(frames, window, network, None, covered, offsets, chunks, description)
+
+    def segments(self, positions: np.ndarray) -> tuple[np.ndarray, BatchSegments | None]:
+        """(``inside`` [F'] indices into ``positions`` of the frames inside the coverage, their segments).
+
+        The last answer is kept, so the SD vector and SD raster priors of one shard share one gather.
+        """
+        positions = np.asarray(positions, dtype=np.int64)
+        key = positions.tobytes()
+        last = self._last[0]
+        if last is not None and last[0] == key:
+            return last[1]
+        inside = np.flatnonzero(self.covered[positions]) if self.network is not None else np.zeros(0, np.int64)
+        batch = None
+        if inside.size:
+            f = self.frames
+            batch = batch_segments(self.network, self.chunk_offsets, self.chunks, positions[inside], f.x_m, f.y_m, f.yaw_rad)
+        self._last[0] = (key, (inside, batch))
+        return inside, batch
+
+    def absent(self, n: int) -> list[Any]:
+        """The value of ``n`` frames before any is filled: the log's reason, or outside the coverage."""
+        reason = OUTSIDE_COVERAGE if self.network is not None else (self.reason or OUTSIDE_COVERAGE)
+        return [Absent(reason)] * n
+
+
+class SdVectorPrior(Prior):
+    """The SD vector prior of one log: OSM roads in the window, clipped, split and resampled."""
+
+    name = "sd"
+
+    def __init__(self, source: SdSource):
+        self.source = source
+
+    @staticmethod
+    def configured(config: RunConfig) -> bool:
+        return config.sd is not None
+
+    @classmethod
+    def for_log(cls, context: LogContext) -> "SdVectorPrior":
+        return cls(SdSource.for_log(context))
+
+    def describe(self) -> dict[str, Any]:
+        return self.source.description
+
+    def extract(self, positions: np.ndarray) -> list[VectorPrior | Absent]:
+        """Each frame's :class:`VectorPrior` (points [N, P, 2] float32 ego metres, classes [N] int8)."""
+        src = self.source
+        out = src.absent(len(positions))
+        inside, batch = src.segments(positions)
+        if batch is not None:
+            for k, v in zip(inside.tolist(), sd_vector_priors(batch, src.window, src.network.sd_class)):
+                out[k] = v
+        return out

@@ -1,4 +1,4 @@
-"""A dataset's HD map in a log's metric CRS, indexed once: :class:`HdMap` and :func:`load_hd_map`.
+"""A dataset's HD map in a log's metric CRS, indexed once: :class:`HdMap` and :class:`IndexedPolylines`.
 
 An :class:`HdMap` holds the map elements that the HD prior and the ground truth are cut from, as
 polyline sets (coordinates + offsets, the GeoArrow layout) in the log's CRS:
@@ -14,7 +14,8 @@ polyline sets (coordinates + offsets, the GeoArrow layout) in the log's CRS:
   whose ego lies outside has no HD prior and no ground truth.
 
 The dataset readers (:mod:`priorkit.sources.av2_map`, :mod:`priorkit.sources.nuscenes`) build it with
-:meth:`HdMap.from_layers`; :func:`load_hd_map` picks the reader from a log's frames.
+:meth:`HdMap.from_layers`; :func:`priorkit.sources.hd_loader.load_hd_map` picks the reader from a log's
+frames. This module imports neither reader, so the readers import it freely.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import shapely
@@ -33,15 +34,12 @@ from priorkit.geometry.polylines import ClippedPieces, clip_segments_to_box, seg
 from priorkit.geometry.projection import LogCRS
 from priorkit.schemas import ELEMENT_CLASS_NAMES, ElementClass
 
-if TYPE_CHECKING:
-    from priorkit.config import HdConfig
-    from priorkit.sources.logs import LogFrames
 
 __all__ = [
     "HdMap",
     "IndexedPolylines",
+    "FramePieces",
     "StaticLines",
-    "load_hd_map",
     "polylines_from_list",
     "rings_of",
     "COVERAGE_MARGIN_M",
@@ -75,6 +73,36 @@ def rings_of(geom: Any) -> list[np.ndarray]:
         rings.append(shapely.get_coordinates(poly.exterior))
         rings.extend(shapely.get_coordinates(r) for r in poly.interiors)
     return rings
+
+
+@dataclass(frozen=True)
+class FramePieces:
+    """Clipped pieces of many frames: ``coords`` [V, 2] float64 ego-frame metres, ``offsets`` [K + 1]
+    int64, ``polyline`` [K] int64 (the index-set polyline of each piece), ``frame_offsets`` [F + 1]
+    int64 (frame f's pieces are ``frame_offsets[f]:frame_offsets[f+1]``)."""
+
+    coords: np.ndarray
+    offsets: np.ndarray
+    polyline: np.ndarray
+    frame_offsets: np.ndarray
+
+    @staticmethod
+    def empty(n_frames: int) -> "FramePieces":
+        """No piece in any of ``n_frames`` frames."""
+        return FramePieces(np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(n_frames + 1, np.int64))
+
+    @property
+    def count(self) -> int:
+        """Number of pieces K."""
+        return int(self.polyline.shape[0])
+
+    def select(self, mask: np.ndarray) -> "FramePieces":
+        """The pieces where ``mask`` [K] is true (frames kept)."""
+        counts = np.diff(self.offsets)
+        vertex_mask = np.repeat(mask, counts)
+        offsets = np.concatenate([[0], np.cumsum(counts[mask])]).astype(np.int64)
+        kept_before = np.concatenate([[0], np.cumsum(mask)])
+        return FramePieces(self.coords[vertex_mask], offsets, self.polyline[mask], kept_before[self.frame_offsets])
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,6 +250,134 @@ class IndexedPolylines:
                 if ((np.abs(first[:, 0]) < half_x_m) & (np.abs(first[:, 1]) < half_y_m)).any():
                     pieces = self._join_ring_ends(pieces, x_m, y_m, c, s, offset)
         return pieces
+
+    def crop_frames(
+        self,
+        x_m: np.ndarray,
+        y_m: np.ndarray,
+        yaw_rad: np.ndarray,
+        half_x_m: float,
+        half_y_m: float,
+        classes: tuple[int, ...] | None = None,
+        offsets: np.ndarray | None = None,
+    ) -> "FramePieces":
+        """:meth:`crop` for F poses at once, in one set of array operations (one bulk index query).
+
+        Args:
+            x_m, y_m, yaw_rad: [F] poses in the log CRS (metres, radians).
+            half_x_m, half_y_m: the window's half extents, metres.
+            classes: keep only these classes (None: all).
+            offsets: [F, 3] per-frame rigid offsets (dx_m, dy_m, dtheta_rad) applied in the ego frame
+                before clipping (``p' = R(dtheta) p + (dx, dy)``), or None.
+
+        Returns:
+            Every frame's pieces, frame f's being ``frame_offsets[f]:frame_offsets[f+1]``; equal to
+            :meth:`crop` frame by frame.
+        """
+        x = np.asarray(x_m, dtype=np.float64).reshape(-1)
+        y = np.asarray(y_m, dtype=np.float64).reshape(-1)
+        yaw = np.asarray(yaw_rad, dtype=np.float64).reshape(-1)
+        n_frames = x.shape[0]
+        c, s = np.cos(yaw), np.sin(yaw)
+        # The rotation ego <- world of every frame (the offset's rotation folded in) and its translation.
+        if offsets is None:
+            r00, r01, r10, r11 = c, s, -s, c
+            ox = oy = np.zeros(n_frames)
+            ex = np.abs(c) * half_x_m + np.abs(s) * half_y_m
+            ey = np.abs(s) * half_x_m + np.abs(c) * half_y_m
+            boxes = shapely.box(x - ex, y - ey, x + ex, y + ey)
+        else:
+            off = np.asarray(offsets, dtype=np.float64).reshape(n_frames, 3)
+            ox, oy = off[:, 0], off[:, 1]
+            co, so = np.cos(off[:, 2]), np.sin(off[:, 2])
+            r00, r01 = co * c + so * s, co * s - so * c
+            r10, r11 = so * c - co * s, so * s + co * c
+            # The window's corners in the world: the offset undone, then the pose.
+            corners = np.array([[half_x_m, half_y_m], [half_x_m, -half_y_m], [-half_x_m, -half_y_m], [-half_x_m, half_y_m]])
+            qx = corners[None, :, 0] - ox[:, None]
+            qy = corners[None, :, 1] - oy[:, None]
+            kx = co[:, None] * qx + so[:, None] * qy
+            ky = -so[:, None] * qx + co[:, None] * qy
+            wx = x[:, None] + c[:, None] * kx - s[:, None] * ky
+            wy = y[:, None] + s[:, None] * kx + c[:, None] * ky
+            boxes = shapely.box(wx.min(axis=1), wy.min(axis=1), wx.max(axis=1), wy.max(axis=1))
+        if n_frames == 0 or self.chunk_start.size == 0:
+            return FramePieces.empty(n_frames)
+        pairs = self.tree.query(boxes)
+        order = np.lexsort((pairs[1], pairs[0]))
+        chunk_frame, chunks = pairs[0][order], pairs[1][order]
+        start = self.chunk_start[chunks]
+        lengths = self.chunk_stop[chunks] - start
+        total = int(lengths.sum())
+        seg = np.repeat(start - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths) + np.arange(total, dtype=np.int64)
+        frame = np.repeat(chunk_frame, lengths)
+        if classes is not None:
+            table = np.zeros(256, dtype=bool)
+            table[np.asarray(classes, dtype=np.int64)] = True
+            keep = table[self.seg_class[seg].astype(np.int64)]
+            seg, frame = seg[keep], frame[keep]
+        if seg.size == 0:
+            return FramePieces.empty(n_frames)
+        v0 = self.seg_start[seg]
+        poly = self.seg_parent[seg]
+
+        def to_ego(p: np.ndarray) -> np.ndarray:
+            dx, dy = p[:, 0] - x[frame], p[:, 1] - y[frame]
+            return np.column_stack([r00[frame] * dx + r01[frame] * dy + ox[frame], r10[frame] * dx + r11[frame] * dy + oy[frame]])
+
+        a, b = to_ego(self.coords[v0]), to_ego(self.coords[v0 + 1])
+        stride = self.count + 1
+        # A piece never continues across frames: clip with (frame, polyline) as the parent.
+        pieces = clip_segments_to_box(a, b, v0, frame * stride + poly, half_x_m, half_y_m)
+        ring_start = self.seg_ring_start[seg]
+        if pieces.count > 1 and ring_start.any():
+            first = a[ring_start]
+            inside = (np.abs(first[:, 0]) < half_x_m) & (np.abs(first[:, 1]) < half_y_m)
+            if inside.any():
+                rings = np.unique(frame[ring_start][inside] * stride + poly[ring_start][inside])
+                pieces = self._join_ring_ends_frames(pieces, rings, stride, to_ego_at=(x, y, r00, r01, r10, r11, ox, oy))
+        piece_frame = pieces.parent // stride
+        frame_offsets = np.searchsorted(piece_frame, np.arange(n_frames + 1)).astype(np.int64)
+        return FramePieces(pieces.coords, pieces.offsets, pieces.parent % stride, frame_offsets)
+
+    def _join_ring_ends_frames(self, pieces: ClippedPieces, rings: np.ndarray, stride: int, to_ego_at: tuple) -> ClippedPieces:
+        """:meth:`_join_ring_ends` over many frames: ``rings`` are the (frame · stride + ring) keys whose
+        start vertex lies strictly inside the window; pieces' parents are such keys too."""
+        x, y, r00, r01, r10, r11, ox, oy = to_ego_at
+        par = pieces.parent
+        k = par.shape[0]
+        parents, first_idx = np.unique(par, return_index=True)
+        _, last_rev = np.unique(par[::-1], return_index=True)
+        last_idx = k - 1 - last_rev
+        poly = parents % stride
+        cand = (first_idx != last_idx) & self.closed[poly] & np.isin(parents, rings)
+        if not cand.any():
+            return pieces
+        kf, kl = first_idx[cand], last_idx[cand]
+        f, p = parents[cand] // stride, poly[cand]
+        v = self.coords[self.offsets[p]]
+        dx, dy = v[:, 0] - x[f], v[:, 1] - y[f]
+        start = np.column_stack([r00[f] * dx + r01[f] * dy + ox[f], r10[f] * dx + r11[f] * dy + oy[f]])
+        head = pieces.coords[pieces.offsets[kf]]
+        tail = pieces.coords[pieces.offsets[kl + 1] - 1]
+        join = (np.abs(head - start).max(axis=1) < _RING_JOIN_TOL_M) & (np.abs(tail - start).max(axis=1) < _RING_JOIN_TOL_M)
+        if not join.any():
+            return pieces
+        kf, kl = kf[join], kl[join]
+        # The first piece of a joined ring is appended (without its first vertex, the shared start) to
+        # its last piece, which keeps its place.
+        keep = np.ones(k, dtype=bool)
+        keep[kf] = False
+        out_id = np.cumsum(keep) - 1
+        out_id[kf] = out_id[kl]
+        counts = np.diff(pieces.offsets)
+        vpiece = np.repeat(np.arange(k), counts)
+        vlocal = np.arange(vpiece.shape[0]) - pieces.offsets[vpiece]
+        sel = np.flatnonzero(keep[vpiece] | (vlocal > 0))
+        order = sel[np.lexsort((sel, ~keep[vpiece[sel]], out_id[vpiece[sel]]))]
+        new_counts = np.bincount(out_id[vpiece[order]], minlength=int(keep.sum()))
+        new_offsets = np.concatenate([[0], np.cumsum(new_counts)]).astype(np.int64)
+        return ClippedPieces(pieces.coords[order], new_offsets, par[keep])
 
     @staticmethod
     def _to_ego(p: np.ndarray, x: float, y: float, c: float, s: float, offset: tuple[float, float, float] | None) -> np.ndarray:
@@ -448,52 +604,3 @@ class HdMap:
             **self.stats,
             "attribution": list(self.attribution),
         }
-
-
-@functools.lru_cache(maxsize=8)
-def _nuscenes_map_cached(path_str: str, mtime_ns: int, location: str, crs: LogCRS) -> HdMap:
-    from priorkit.sources.nuscenes import read_nuscenes_map
-
-    return read_nuscenes_map(Path(path_str), location, crs)
-
-
-@functools.lru_cache(maxsize=8)
-def _av2_map_cached(path_str: str, mtime_ns: int, crs: LogCRS) -> HdMap:
-    from priorkit.sources.av2_map import read_av2_map
-
-    return read_av2_map(Path(path_str), crs)
-
-
-def load_hd_map(frames: "LogFrames", hd_cfg: "HdConfig | None" = None) -> HdMap | None:
-    """The HD map of a log's frames, or None when its dataset has none.
-
-    Argoverse 2: the log's ``map/log_map_archive_*.json`` (``frames.map_path``). nuScenes: frames whose
-    CRS is ``nuscenes:<location>`` read ``<dataroot>/maps/expansion/<location>.json``, the dataroot being
-    ``hd_cfg.dataroot`` or else two folders above the frames' table folder (``frames.map_path`` when the
-    reader set it). Parsed maps are cached per file, so the scenes of one location share one parse.
-
-    Raises:
-        MapError: the map file is malformed (the message names the file and the element).
-    """
-    crs: LogCRS = frames.crs
-    if crs.name.startswith("nuscenes:"):
-        location = crs.name.split(":", 1)[1]
-        path = None
-        if hd_cfg is not None and getattr(hd_cfg, "dataroot", None) is not None:
-            path = Path(hd_cfg.dataroot) / "maps" / "expansion" / f"{location}.json"
-        elif frames.map_path is not None:
-            path = Path(frames.map_path)
-        if path is None or not path.is_file():
-            from priorkit.errors import MapError
-
-            raise MapError(
-                f"nuScenes map expansion {path or f'maps/expansion/{location}.json'} not found for log "
-                f"{frames.log_id}; install the map expansion under the dataroot or set [hd] dataroot"
-            )
-        hd = _nuscenes_map_cached(str(path.resolve()), path.stat().st_mtime_ns, location, crs)
-        return hd.for_log(frames.log_id)
-    if frames.map_path is not None and Path(frames.map_path).name.startswith("log_map_archive_"):
-        path = Path(frames.map_path)
-        hd = _av2_map_cached(str(path.resolve()), path.stat().st_mtime_ns, crs)
-        return hd.for_log(frames.log_id)
-    return None

@@ -22,7 +22,8 @@ from typing import Any
 
 from priorkit.config import EgoWindow, FramesConfig, HdConfig
 from priorkit.errors import ConfigError, LogError
-from priorkit.sources.hd_map import HdMap, load_hd_map
+from priorkit.sources.hd_loader import load_hd_map
+from priorkit.sources.hd_map import HdMap
 from priorkit.sources.logs import LogFrames
 from priorkit.splits import AreaSplit, area_split
 

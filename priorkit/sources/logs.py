@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 
 from priorkit.errors import LogError
 from priorkit.geometry.projection import LogCRS, transverse_mercator_crs
-from priorkit.priors.base import Pose
+from priorkit.geometry.pose import Pose
 
 __all__ = ["LogFrames", "select_frames", "split_from_path", "read_gps_log", "check_finite"]
 

@@ -18,6 +18,8 @@ from priorkit.schemas import SD_PALETTE_RGB, SDClass
 from priorkit.sources.osm import OsmRoads, project_roads
 
 WINDOW = EgoWindow()
+#: The same window with polylines never cut (the axes are what these tests pin, not the splitting).
+WHOLE = EgoWindow(max_polyline_length_m=math.inf)
 
 
 def _roads_through(crs, lines_xy: list[np.ndarray], classes: list[int]) -> OsmRoads:
@@ -46,7 +48,7 @@ def _sd_for(roads: OsmRoads, crs, pose: Pose):
     net = project_roads(roads, crs)
     offsets, chunks = net.query_windows(window_corners_world(WINDOW, np.array([pose.x_m]), np.array([pose.y_m]), np.array([pose.yaw_rad])))
     segs = frame_segments(net, chunks[offsets[0] : offsets[1]], pose)
-    return sd_vector_prior(segs, WINDOW, net.sd_class), draw_sd_raster(segs, WINDOW, 1.5)
+    return sd_vector_prior(segs, WHOLE, net.sd_class), draw_sd_raster(segs, WINDOW, 1.5)
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.7, -2.4, math.pi / 2])

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import sys
 from pathlib import Path
 
 import cv2
@@ -13,11 +15,12 @@ import shapely
 from priorkit.config import EgoWindow
 from priorkit.geometry.polylines import piece_lengths
 from priorkit.priors.base import Absent, Pose
-from priorkit.priors.ground_truth import GroundTruthBuilder
-from priorkit.priors.hd_vector import HdPrior
 from priorkit.schemas import ELEMENT_CLASS_NAMES, ELEMENT_PALETTE_RGB
 from priorkit.sources.av2 import read_av2_log
-from priorkit.sources.hd_map import load_hd_map
+from priorkit.sources.hd_loader import load_hd_map
+
+sys.path.append(str(Path(__file__).resolve().parent))
+from one_frame import gt_many, gt_one, gt_prior, hd_one  # noqa: E402
 
 LOG = Path(__file__).resolve().parents[2] / "examples/pittsburgh/data/adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 WINDOW = EgoWindow()
@@ -87,7 +90,7 @@ def _mine(elements) -> list[tuple[int, float]]:
 def test_counts_per_class_match_hand_check_and_shapely(log, raw, frame):
     frames, hd = log
     pose = frames.pose(frame)
-    gt = GroundTruthBuilder.for_log(hd, WINDOW).extract(pose)
+    gt = gt_one(hd, WINDOW, pose)
     mine = _mine(gt)
     assert tuple(n for n, _ in mine) == HAND_CHECKED[frame]
     ref = _reference(raw, pose)
@@ -98,7 +101,7 @@ def test_counts_per_class_match_hand_check_and_shapely(log, raw, frame):
 
 def test_elements_lie_in_window_and_types(log):
     frames, hd = log
-    gt = GroundTruthBuilder.for_log(hd, WINDOW).extract(frames.pose(100))
+    gt = gt_one(hd, WINDOW, frames.pose(100))
     assert gt.coords.dtype == np.float32 and gt.offsets.dtype == np.int64 and gt.classes.dtype == np.int8
     assert gt.offsets[0] == 0 and gt.offsets[-1] == gt.coords.shape[0]
     assert (np.diff(gt.offsets) >= 2).all()
@@ -110,7 +113,7 @@ def test_elements_lie_in_window_and_types(log):
 def test_window_edge_never_becomes_an_element(log):
     """No element runs along the window's edge: polygon rings are clipped as lines."""
     frames, hd = log
-    gt = GroundTruthBuilder.for_log(hd, WINDOW).extract(frames.pose(120))
+    gt = gt_one(hd, WINDOW, frames.pose(120))
     c = gt.coords.astype(np.float64)
     for k in range(gt.count):
         seg = c[gt.offsets[k] : gt.offsets[k + 1]]
@@ -123,7 +126,7 @@ def test_window_edge_never_becomes_an_element(log):
 
 def test_crossing_inside_window_is_one_closed_ring(log):
     frames, hd = log
-    gt = GroundTruthBuilder.for_log(hd, WINDOW).extract(frames.pose(159))
+    gt = gt_one(hd, WINDOW, frames.pose(159))
     rings = [gt.coords[gt.offsets[k] : gt.offsets[k + 1]] for k in np.flatnonzero(gt.classes == 1)]
     closed = [r for r in rings if np.allclose(r[0], r[-1], atol=1e-4)]
     assert closed, "at least one crossing lies wholly in the window"
@@ -133,9 +136,9 @@ def test_crossing_inside_window_is_one_closed_ring(log):
 def test_absent_outside_map_and_without_map(log):
     frames, hd = log
     far = Pose(0, 0, x_m=-5000.0, y_m=-5000.0, yaw_rad=0.0, lon_deg=0.0, lat_deg=0.0)
-    assert GroundTruthBuilder.for_log(hd, WINDOW).extract(far) == Absent("outside HD map")
-    assert GroundTruthBuilder.for_log(None, WINDOW).extract(frames.pose(0)) == Absent("no HD map for this log")
-    assert isinstance(GroundTruthBuilder.for_log(hd, WINDOW).describe()["attribution"], list)
+    assert gt_one(hd, WINDOW, far) == Absent("outside HD map")
+    assert gt_one(None, WINDOW, frames.pose(0)) == Absent("no HD map for this log")
+    assert isinstance(gt_prior(hd, WINDOW).describe()["attribution"], list)
 
 
 def _render(gt, prior) -> np.ndarray:
@@ -159,8 +162,8 @@ def test_render_picture(log, tmp_path):
     tiles = []
     for i in (0, 120):
         pose = frames.pose(i)
-        gt = GroundTruthBuilder.for_log(hd, WINDOW).extract(pose)
-        prior, _ = HdPrior.for_log(hd, WINDOW).extract(pose)
+        gt = gt_one(hd, WINDOW, pose)
+        prior, _ = hd_one(hd, WINDOW, pose)
         tiles.append(_render(gt, prior))
     out = tmp_path / "gt_frames.png"
     assert cv2.imwrite(str(out), np.concatenate(tiles, axis=1))
@@ -185,7 +188,7 @@ def test_ring_starting_inside_the_window_is_one_piece():
     # A 20 m x 40 m ring starting at the ego, running out of the window through its right edge and back.
     ring = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, -40.0], [-10.0, -40.0], [-10.0, 0.0], [0.0, 0.0]])
     hd = _square_map(ring)
-    gt = GroundTruthBuilder.for_log(hd, WINDOW).extract(Pose(0, 0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    gt = gt_one(hd, WINDOW, Pose(0, 0, 0.0, 0.0, 0.0, 0.0, 0.0))
     assert gt.count == 1
     piece = gt.coords[gt.offsets[0] : gt.offsets[1]]
     np.testing.assert_allclose(piece[0], [-10.0, -15.0])
@@ -199,8 +202,8 @@ def test_map_pickles_for_worker_processes(log):
     frames, hd = log
     again = pickle.loads(pickle.dumps(hd))
     pose = frames.pose(7)
-    a = GroundTruthBuilder.for_log(hd, WINDOW).extract(pose)
-    b = GroundTruthBuilder.for_log(again, WINDOW).extract(pose)
+    a = gt_one(hd, WINDOW, pose)
+    b = gt_one(again, WINDOW, pose)
     np.testing.assert_array_equal(a.coords, b.coords)
     np.testing.assert_array_equal(a.classes, b.classes)
 
@@ -209,17 +212,18 @@ def test_random_poses_match_shapely(log, raw):
     """Any pose in the map, any yaw: counts and lengths per class equal the shapely reference."""
     frames, hd = log
     rng = np.random.default_rng(11)
-    gt = GroundTruthBuilder.for_log(hd, WINDOW)
+    # Random windows may hold the archive's crop cuts (absent there): the geometry is checked everywhere.
+    hd = dataclasses.replace(hd, cut_points=np.zeros((0, 2)))
     x0, y0, x1, y1 = 1340.0, 90.0, 1630.0, 330.0
-    checked = 0
-    while checked < 25:
+    poses = []
+    while len(poses) < 25:
         x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
-        if not hd.contains(x, y):
-            continue
-        pose = Pose(checked, 0, float(x), float(y), float(rng.uniform(-np.pi, np.pi)), 0.0, 0.0)
-        mine = _mine(gt.extract(pose))
+        if hd.contains(x, y):
+            poses.append(Pose(len(poses), 0, float(x), float(y), float(rng.uniform(-np.pi, np.pi)), 0.0, 0.0))
+    # One batch of 25 frames against 25 shapely references.
+    for pose, elements in zip(poses, gt_many(hd, WINDOW, poses)):
+        mine = _mine(elements)
         ref = _reference(raw, pose)
         for cls, ((n, length), (n_ref, length_ref)) in enumerate(zip(mine, ref)):
             assert n == n_ref, (ELEMENT_CLASS_NAMES[cls], pose)
             assert length == pytest.approx(length_ref, abs=0.01), (ELEMENT_CLASS_NAMES[cls], pose)
-        checked += 1

@@ -20,7 +20,7 @@ from priorkit.fetch import fetch_tiles, plan_tiles  # noqa: E402
 from priorkit.geometry.projection import av2_city_crs, transverse_mercator_crs  # noqa: E402
 from priorkit.geometry.tiles import choose_zoom, lonlat_to_global_px  # noqa: E402
 from priorkit.priors.base import Absent, EncodedImage, Pose  # noqa: E402
-from priorkit.priors.satellite import SatellitePrior  # noqa: E402
+from priorkit.priors.satellite import SatelliteRenderer  # noqa: E402
 from priorkit.sources.tiles import TileCache, parse_tile_source  # noqa: E402
 
 WINDOW = EgoWindow()
@@ -87,7 +87,7 @@ def test_every_canvas_pixel_lands_on_its_global_pixel(server, tmp_path, place, t
     poses = [_pose(crs, lat0, yaw, k) for k, yaw in enumerate(YAWS)]
     assert abs(poses[0].lat_deg - lat0) < 0.01
     _fill_cache(cfg, crs, poses, tmp_path)
-    prior = SatellitePrior(cfg, WINDOW, crs, tmp_path, interpolation=cv2.INTER_NEAREST)
+    prior = SatelliteRenderer(cfg, WINDOW, crs, tmp_path, interpolation=cv2.INTER_NEAREST)
     for pose in poses:
         out = prior.extract(pose)
         assert isinstance(out, EncodedImage) and out.encoding == "png"
@@ -112,7 +112,7 @@ def test_forward_is_up_and_left_is_left(server, tmp_path):
     cfg = _cfg(server, 256)
     pose = Pose(0, 0, 0.0, 0.0, 0.0, 32.58, 0.0)
     _fill_cache(cfg, crs, [pose], tmp_path)
-    img = SatellitePrior(cfg, WINDOW, crs, tmp_path, interpolation=cv2.INTER_NEAREST).render(pose)
+    img = SatelliteRenderer(cfg, WINDOW, crs, tmp_path, interpolation=cv2.INTER_NEAREST).render(pose)
     ix, iy = decode_coord_image(img)
     # top row (front) further east (larger gx) than bottom row; left column further north (smaller gy)
     east = (int(ix[0, 50]) - int(ix[-1, 50])) % 4096
@@ -126,7 +126,7 @@ def test_reads_exactly_the_corner_range_plus_margin(server, tmp_path):
     cfg = _cfg(server, 256)
     pose = _pose(crs, lat0, 0.9)
     plan = _fill_cache(cfg, crs, [pose], tmp_path)
-    prior = SatellitePrior(cfg, WINDOW, crs, tmp_path)
+    prior = SatelliteRenderer(cfg, WINDOW, crs, tmp_path)
     assert isinstance(prior.extract(pose), EncodedImage)
     # independent: the corners' global pixels, +-1 px, floor-divided by the tile size
     z = choose_zoom(pose.lat_deg, 0.3, 256)
@@ -144,7 +144,7 @@ def test_reads_exactly_the_corner_range_plus_margin(server, tmp_path):
         path = cache.path(*t)
         data = path.read_bytes()
         path.unlink()
-        got = SatellitePrior(cfg, WINDOW, crs, tmp_path).extract(pose)
+        got = SatelliteRenderer(cfg, WINDOW, crs, tmp_path).extract(pose)
         assert got == Absent("tile not cached")
         path.write_bytes(data)
 
@@ -154,14 +154,14 @@ def test_absent_reasons_and_no_network(tmp_path):
     with TileServer() as server:
         cfg = _cfg(server, 512)
         pose = _pose(crs, lat0, 0.2)
-        prior = SatellitePrior(cfg, WINDOW, crs, tmp_path)
+        prior = SatelliteRenderer(cfg, WINDOW, crs, tmp_path)
         assert prior.extract(pose) == Absent("tile not cached")
         assert server.log == []  # extract never calls the network
         plan = plan_tiles(cfg, WINDOW, crs, np.array([pose.x_m]), np.array([pose.y_m]), np.array([0.2]), tmp_path)
         server.no_coverage.add(plan.tiles[0])
         report = fetch_tiles(cfg, plan, tmp_path, None, backoff_base_s=0.01)
         assert report.not_found == 1 and report.done == len(plan.tiles) - 1
-        assert SatellitePrior(cfg, WINDOW, crs, tmp_path).extract(pose) == Absent("no imagery coverage")
+        assert SatelliteRenderer(cfg, WINDOW, crs, tmp_path).extract(pose) == Absent("no imagery coverage")
 
 
 def test_corrupt_cache_entry_is_an_error_naming_the_file(server, tmp_path):
@@ -172,19 +172,19 @@ def test_corrupt_cache_entry_is_an_error_naming_the_file(server, tmp_path):
     path = TileCache(tmp_path, parse_tile_source(cfg.tiles, 256)).path(*plan.tiles[0])
     path.write_bytes(path.read_bytes()[:-10] + b"0123456789")
     with pytest.raises(CacheError, match=str(path.name)):
-        SatellitePrior(cfg, WINDOW, crs, tmp_path).extract(pose)
+        SatelliteRenderer(cfg, WINDOW, crs, tmp_path).extract(pose)
 
 
 def test_jpeg_output_quality_and_determinism(server, tmp_path):
     crs, lat0 = PLACES["pittsburgh"]
     pose = _pose(crs, lat0, 1.3)
     _fill_cache(_cfg(server, 512), crs, [pose], tmp_path)
-    hi = SatellitePrior(_cfg(server, 512, "jpeg"), WINDOW, crs, tmp_path).extract(pose)
+    hi = SatelliteRenderer(_cfg(server, 512, "jpeg"), WINDOW, crs, tmp_path).extract(pose)
     lo_cfg = SatelliteConfig(tiles=server.template(), encoding="jpeg", jpeg_quality=20, tile_size_px=512)
-    lo = SatellitePrior(lo_cfg, WINDOW, crs, tmp_path).extract(pose)
+    lo = SatelliteRenderer(lo_cfg, WINDOW, crs, tmp_path).extract(pose)
     assert hi.encoding == "jpeg" and hi.data[:3] == b"\xff\xd8\xff"
     assert len(lo.data) < len(hi.data)
-    prior = SatellitePrior(_cfg(server, 512, "jpeg"), WINDOW, crs, tmp_path)
+    prior = SatelliteRenderer(_cfg(server, 512, "jpeg"), WINDOW, crs, tmp_path)
     assert prior.extract(pose).data == prior.extract(pose).data == hi.data
     # picklable for worker processes, same output after the round trip
     clone = pickle.loads(pickle.dumps(prior))
@@ -196,7 +196,7 @@ def test_jpeg_output_quality_and_determinism(server, tmp_path):
 def test_describe_has_provider_tileset_zoom_attribution(server, tmp_path):
     crs, lat0 = PLACES["pittsburgh"]
     cfg = SatelliteConfig(tiles="mapbox-satellite", tile_size_px=512)
-    prior = SatellitePrior.for_log(cfg, WINDOW, crs, tmp_path)
+    prior = SatelliteRenderer.from_config(cfg, WINDOW, crs, tmp_path)
     prior.extract(_pose(crs, lat0, 0.0))
     d = prior.describe()
     assert d["provider"] == "mapbox" and d["tileset"] == "mapbox.satellite"
@@ -225,7 +225,7 @@ def test_plan_and_extract_agree_on_the_tiles_for_random_poses(tmp_path, tile):
         p = tmp_path / "tiles" / str(z) / str(tx) / f"{ty}.png"
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_bytes(coord_tile_png(z, tx, ty, tile))
-    prior = SatellitePrior(cfg, WINDOW, crs, tmp_path, lru_tiles=8)
+    prior = SatelliteRenderer(cfg, WINDOW, crs, tmp_path, lru_tiles=8)
     lon, lat = crs.to_lonlat(x, y)
     for i in range(n):
         pose = Pose(i, i, float(x[i]), float(y[i]), float(yaw[i]), float(lon[i]), float(lat[i]))

@@ -14,7 +14,7 @@ from priorkit.errors import MapError
 from priorkit.geometry.polylines import piece_lengths
 from priorkit.sources.av2 import read_av2_log
 from priorkit.sources.av2_map import read_av2_map
-from priorkit.sources.hd_map import load_hd_map
+from priorkit.sources.hd_loader import load_hd_map
 from priorkit.sources.logs import LogFrames
 
 LOG = Path(__file__).resolve().parents[2] / "examples/pittsburgh/data/adcf7d18-0510-35b0-a2fa-b4cea13a6d76"

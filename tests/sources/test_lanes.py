@@ -11,9 +11,11 @@ import shapely
 from priorkit.config import EgoWindow
 from priorkit.errors import ConfigError
 from priorkit.geometry.projection import transverse_mercator_crs
-from priorkit.priors.ground_truth import GroundTruthBuilder
+from priorkit.priors.ground_truth import GroundTruthPrior
+from priorkit.priors.hd_vector import HdSource
 from priorkit.sources.av2 import read_av2_log
-from priorkit.sources.hd_map import HdMap, load_hd_map
+from priorkit.sources.hd_loader import load_hd_map
+from priorkit.sources.hd_map import HdMap
 from priorkit.sources.lanes import lane_frames, sample_lane_frames, sample_lane_poses
 
 LOG = Path(__file__).resolve().parents[2] / "examples/pittsburgh/data/adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
@@ -75,8 +77,8 @@ def test_lane_frames_fields_and_split(hd):
     d = np.hypot(frames.x_m[tr][:, None] - frames.x_m[va][None], frames.y_m[tr][:, None] - frames.y_m[va][None])
     assert d.min() >= 2 * window.half_diagonal_m
     # Every lane frame is inside the map and has ground truth.
-    gt = GroundTruthBuilder.for_log(hd, window)
-    assert all(gt.extract(frames.pose(i)).count > 0 for i in range(0, len(frames), 50))
+    gt = GroundTruthPrior(HdSource.from_map(hd, window, frames))
+    assert all(e.count > 0 for e in gt.extract(np.arange(0, len(frames), 50)))
     assert len(lane_frames(hd, 2.0, split_seed=2)) == len(frames)
 
 

@@ -16,9 +16,9 @@ import pytest
 from priorkit.config import EgoWindow, HdConfig
 from priorkit.errors import ConfigError, LogError, MapError
 from priorkit.geometry.projection import NUSCENES_ORIGINS
-from priorkit.priors.ground_truth import GroundTruthBuilder
-from priorkit.priors.hd_vector import HdPrior
-from priorkit.sources.hd_map import load_hd_map
+from priorkit.priors.ground_truth import GroundTruthPrior
+from priorkit.priors.hd_vector import HdSource, HdVectorPrior
+from priorkit.sources.hd_loader import load_hd_map
 from priorkit.sources.nuscenes import discretise_arcline_path, official_scene_splits, read_nuscenes_map, read_nuscenes_scenes
 
 _SPEC = importlib.util.spec_from_file_location(
@@ -131,22 +131,26 @@ def test_map_layers(dataroot, scenes):
 def test_ground_truth_and_prior_at_a_frame(scenes):
     east = scenes[0]
     hd = load_hd_map(east)
-    pose = east.pose(5)  # x = 435, on the eastbound inner lane, 105 m before the crossing
-    gt = GroundTruthBuilder.for_log(hd, EgoWindow()).extract(pose)
+    # x = 435 (frame 5), on the eastbound inner lane, 105 m before the crossing; x = 477 (frame 19): the
+    # crossing at x = 540..544 is 63 m ahead, outside the window.
+    gt, near_gt = GroundTruthPrior(HdSource.from_map(hd, EgoWindow(), east)).extract(np.array([5, 19]))
     ys = sorted(round(float(gt.coords[gt.offsets[k], 1]), 3) for k in range(gt.count))
     dy = mk.LANE_W / 2
     assert np.bincount(gt.classes, minlength=3).tolist() == [3, 0, 2]
     assert ys == sorted([-mk.HALF_ROAD + dy, -mk.LANE_W + dy, dy, mk.LANE_W + dy, mk.HALF_ROAD + dy])
-    near = east.pose(19)  # x = 477: the crossing at x = 540..544 is 63 m ahead, outside the window
-    assert 1 not in GroundTruthBuilder.for_log(hd, EgoWindow()).extract(near).classes
+    assert 1 not in near_gt.classes
     west = scenes[1]
-    pose = west.pose(6)  # x = 562, heading west: the crossing is 18..22 m ahead
-    gt = GroundTruthBuilder.for_log(hd, EgoWindow()).extract(pose)
+    # x = 562 (frame 6), heading west: the crossing is 18..22 m ahead
+    source = HdSource.from_map(hd, EgoWindow(), west)
+    (gt,) = GroundTruthPrior(source).extract(np.array([6]))
     xing = gt.coords[gt.offsets[np.flatnonzero(gt.classes == 1)[0]] : gt.offsets[np.flatnonzero(gt.classes == 1)[0] + 1]]
     assert xing[:, 0].min() == pytest.approx(18.0) and xing[:, 0].max() == pytest.approx(22.0)
     assert np.allclose(xing[0], xing[-1])  # one closed ring
-    v, _ = HdPrior.for_log(hd, EgoWindow()).extract(pose)
-    assert v.count == 2 and (v.classes == 2).all()
+    (v,) = HdVectorPrior(source).extract(np.array([6]))
+    # The two road edges, each 60 m across the window, cut into parts of at most max_polyline_length_m.
+    assert (v.classes == 2).all() and len({round(float(y), 3) for y in v.points[:, :, 1].ravel()}) == 2
+    lengths = np.linalg.norm(np.diff(v.points, axis=1), axis=2).sum(axis=1)
+    assert lengths.sum() == pytest.approx(120.0, abs=1e-3) and lengths.max() <= EgoWindow().max_polyline_length_m + 1e-4
 
 
 def test_arcline_quarter_circle():

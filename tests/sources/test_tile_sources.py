@@ -19,7 +19,7 @@ from priorkit.errors import AuthError, CacheError, ConfigError  # noqa: E402
 from priorkit.fetch import fetch_tiles, plan_tiles  # noqa: E402
 from priorkit.geometry.projection import transverse_mercator_crs  # noqa: E402
 from priorkit.priors.base import Absent, Pose  # noqa: E402
-from priorkit.priors.satellite import SatellitePrior  # noqa: E402
+from priorkit.priors.satellite import SatelliteRenderer  # noqa: E402
 from priorkit.sources.tiles import (  # noqa: E402
     MISSING,
     NOT_FOUND,
@@ -106,10 +106,10 @@ def test_satellite_prior_is_identical_from_every_source(setup):
     for name, tiles in [("http", cfg.tiles), ("mbtiles", f"mbtiles:{tmp / 'imagery.mbtiles'}"),
                         ("dir", f"dir:{tmp / 'tiles'}")]:
         c = SatelliteConfig(tiles=tiles, encoding="png", tile_size_px=256)
-        prior = SatellitePrior(c, WINDOW, CRS, tmp / "cache", interpolation=cv2.INTER_NEAREST)
+        prior = SatelliteRenderer(c, WINDOW, CRS, tmp / "cache", interpolation=cv2.INTER_NEAREST)
         out[name] = [prior.extract(p).data for p in poses]
     assert out["http"] == out["mbtiles"] == out["dir"]
-    mb = SatellitePrior(SatelliteConfig(tiles=f"mbtiles:{tmp / 'imagery.mbtiles'}", tile_size_px=256),
+    mb = SatelliteRenderer(SatelliteConfig(tiles=f"mbtiles:{tmp / 'imagery.mbtiles'}", tile_size_px=256),
                         WINDOW, CRS, tmp / "cache")
     assert mb.describe()["attribution"] == "© test imagery"
     # a local source that lacks the tile: no coverage
