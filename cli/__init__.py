@@ -339,6 +339,32 @@ def align(
         _fail("the offset could not be estimated for some logs (see above)")
 
 
+@app.command("eval")
+@_handles_errors
+def eval_(
+    predictions: Path = typer.Argument(..., help="Predictions Parquet: log_id, timestamp_ns, pred_points, pred_class, pred_score [, subset]."),
+    shard_dir: Path = typer.Argument(..., help="The output folder of `priorkit extract` holding the ground truth."),
+    by_subset: bool = typer.Option(False, "--by-subset", help="Also score each presence subset (the paper's powerset table)."),
+    planning: bool = typer.Option(False, "--planning", help="Planning L2 at 1/2/3 s against the shards' ego_future."),
+    split: Optional[str] = typer.Option(None, "--split", help="Score only the frames of this split (train, val, ...)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as one JSON object."),
+    verbose: int = VERBOSE,
+    quiet: bool = QUIET,
+) -> None:
+    """Score predicted map elements with MapTR's Chamfer-distance AP (0.5 / 1.0 / 1.5 m) per class, and mAP."""
+    from priorkit.eval import evaluate_files, format_result, format_subset_table
+
+    _logging(verbose, quiet)
+    result = evaluate_files(predictions, shard_dir, by_subset=by_subset, split=split, planning=planning)
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    typer.echo(format_result(result))
+    if by_subset:
+        typer.echo("\nAP per presence subset (%, mean over 0.5 / 1.0 / 1.5 m):")
+        typer.echo(format_subset_table(result))
+
+
 def _pm(r: dict[str, Any], key: str, unit: str, digits: int = 2) -> str:
     """``key value ± sigma unit``, or ``key unconstrained`` where the roads do not fix that axis."""
     value, sigma = r.get(key), r.get(f"sigma_{key}")
