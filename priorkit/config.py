@@ -38,8 +38,9 @@ __all__ = [
 
 
 #: The default longest polyline of a vector prior before resampling, metres (see ``docs/schema.md``:
-#: measured so that an 11-point polyline stays within one pixel, 0.3 m, of its source on real maps).
-DEFAULT_MAX_POLYLINE_LENGTH_M = 10.0
+#: the longest that keeps an 11-point polyline within 0.2 m of its source on the demo map's lane frames and
+#: log, under one pixel of 0.3 m; ``benchmarks/bench_polyline_shape.py`` measures it).
+DEFAULT_MAX_POLYLINE_LENGTH_M = 5.0
 
 
 @dataclass(frozen=True)

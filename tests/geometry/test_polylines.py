@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pytest
 import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -134,3 +137,49 @@ def test_resample_many_pieces_at_once_matches_one_by_one():
     together = resample_pieces(coords, offsets, 11)
     for k, p in enumerate(parts):
         np.testing.assert_allclose(together[k], resample_pieces(p, np.array([0, len(p)]), 11)[0])
+
+
+def test_split_by_length_against_shapely():
+    """Parts of equal length, none longer than the limit, tracing exactly the source (shapely)."""
+    import shapely
+
+    from priorkit.geometry.polylines import split_by_length
+
+    rng = np.random.default_rng(0)
+    lines = [np.cumsum(rng.normal(size=(m, 2)) * 3, axis=0) for m in (2, 5, 17, 40)]
+    coords = np.concatenate(lines)
+    offsets = np.concatenate([[0], np.cumsum([len(a) for a in lines])])
+    out, out_offsets, source = split_by_length(coords, offsets, 4.0)
+    assert (np.diff(source) >= 0).all()
+    for k, line in enumerate(lines):
+        g = shapely.LineString(line)
+        parts = [out[out_offsets[j] : out_offsets[j + 1]] for j in np.flatnonzero(source == k)]
+        lengths = [shapely.LineString(p).length for p in parts]
+        assert len(parts) == max(1, math.ceil(g.length / 4.0))
+        assert sum(lengths) == pytest.approx(g.length, abs=1e-9)
+        assert max(lengths) <= 4.0 + 1e-9 and np.ptp(lengths) < 1e-6
+        for a, b in zip(parts[:-1], parts[1:]):
+            np.testing.assert_array_equal(a[-1], b[0])
+        merged = shapely.LineString(np.concatenate([parts[0]] + [p[1:] for p in parts[1:]]))
+        assert shapely.hausdorff_distance(merged, g) < 1e-9
+        # Every source vertex is kept.
+        for v in line:
+            assert np.abs(np.concatenate(parts) - v).max(axis=1).min() < 1e-12
+
+
+def test_split_by_length_inf_and_short_lines_are_unchanged():
+    from priorkit.geometry.polylines import resample_pieces, resample_split, split_by_length
+
+    coords = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 4.0], [10.0, 10.0], [11.0, 10.0]])
+    offsets = np.array([0, 3, 5])
+    for limit in (math.inf, 100.0):
+        out, out_offsets, source = split_by_length(coords, offsets, limit)
+        np.testing.assert_array_equal(out, coords)
+        np.testing.assert_array_equal(out_offsets, offsets)
+        np.testing.assert_array_equal(source, [0, 1])
+    points, source = resample_split(coords, offsets, 11, math.inf)
+    np.testing.assert_array_equal(points, resample_pieces(coords, offsets, 11))
+    # A hand-worked case: the 7 m L-shape cut at 3.5 m has its cut point 0.5 m up the second leg.
+    out, out_offsets, source = split_by_length(coords[:3], offsets[:2], 3.5)
+    np.testing.assert_allclose(out, [[0, 0], [3, 0], [3, 0.5], [3, 0.5], [3, 4]])
+    np.testing.assert_array_equal(out_offsets, [0, 3, 5])
