@@ -19,12 +19,16 @@ from priorkit.errors import LogError
 from priorkit.geometry.projection import AV2_CITY_ORIGINS, av2_city_crs
 from priorkit.geometry.se2 import yaw_from_quaternion_wxyz
 from priorkit.sources.logs import LogFrames, check_finite, select_frames, split_from_path
+from priorkit.sources.pose_checks import check_quaternion_norms, check_time_unit, dedupe_timestamps
 
 __all__ = ["read_av2_log", "av2_map_path", "av2_city_of", "AV2_ATTRIBUTION", "POSE_FILE"]
 
 AV2_ATTRIBUTION = "Argoverse 2 data, CC BY-NC-SA 4.0"
 POSE_FILE = "city_SE3_egovehicle.feather"
 _POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m")
+#: Poses per second of an Argoverse 2 sensor log (one per sensor timestamp; the demo log: 165): names the
+#: likely unit of a wrong time column.
+AV2_POSE_RATE_HZ = 150.0
 _MAP_RE = re.compile(r"log_map_archive_.*____([A-Z]{3})_city_\d+\.json$")
 
 
@@ -57,9 +61,14 @@ def read_av2_log(log_dir: str | Path, rate_hz: float | None = 10.0, city: str | 
 
     Yaw comes from the scalar-first quaternion (rotation about +z, CCW from the city frame's +x).
 
+    The poses are checked first (:mod:`priorkit.sources.pose_checks`): unit quaternions (within
+    :data:`~priorkit.sources.pose_checks.QUATERNION_NORM_TOLERANCE`), timestamps whose rows per second fit
+    nanoseconds, one pose per timestamp (rows repeated exactly are dropped with a WARNING).
+
     Raises:
-        LogError: the folder or pose file is missing or truncated, a column is missing, the log is empty, or
-            a pose has a NaN (the error names the file and row).
+        LogError: the folder or pose file is missing or truncated, a column is missing, the log is empty, a
+            pose has a NaN, a quaternion is not unit, the timestamps are not nanoseconds, or one timestamp
+            has different poses (the error names the file and row).
     """
     log_dir = Path(log_dir)
     pose_path = log_dir / POSE_FILE
@@ -81,9 +90,16 @@ def read_av2_log(log_dir: str | Path, rate_hz: float | None = 10.0, city: str | 
     cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in _POSE_COLUMNS}
     check_finite({c: cols[c] for c in _POSE_COLUMNS[1:]}, pose_path)
     ts = cols["timestamp_ns"].astype(np.int64)
+    quats = np.column_stack([cols[c] for c in ("qw", "qx", "qy", "qz")]).astype(np.float64)
+    check_quaternion_norms(quats, str(pose_path), timestamps=ts)
     order = np.argsort(ts, kind="stable")
     ts = ts[order]
-    keep = np.concatenate([[True], np.diff(ts) > 0])  # drop exact duplicate timestamps
+    check_time_unit(ts, str(pose_path), declared="nanoseconds", nominal_rate_hz=AV2_POSE_RATE_HZ, frame_rate_hz=rate_hz)
+    names = _POSE_COLUMNS[1:] + (("tz_m",) if "tz_m" in table.column_names else ())
+    pose_values = np.column_stack(
+        [cols[c] if c in cols else table.column(c).to_numpy(zero_copy_only=False) for c in names]
+    ).astype(np.float64)
+    keep = dedupe_timestamps(ts, pose_values[order], names, str(pose_path), lambda i: f"row {int(order[i])}")
     order, ts = order[keep], ts[keep]
     city_code = av2_city_of(log_dir, city)
     crs = av2_city_crs(city_code)

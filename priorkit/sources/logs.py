@@ -29,6 +29,13 @@ import pyarrow.parquet as pq
 from priorkit.errors import LogError
 from priorkit.geometry.projection import LogCRS, transverse_mercator_crs
 from priorkit.geometry.pose import Pose
+from priorkit.sources.pose_checks import (
+    check_heading,
+    check_lat_lon,
+    check_time_unit,
+    dedupe_timestamps,
+    warn_if_sparse,
+)
 
 __all__ = ["LogFrames", "select_frames", "split_from_path", "read_gps_log", "check_finite"]
 
@@ -149,6 +156,10 @@ def check_finite(values: dict[str, np.ndarray], path: Path) -> None:
 
 
 _TIME_COLUMNS = {"timestamp_ns": 1, "timestamp_s": 1_000_000_000, "timestamp": 1_000_000_000}
+
+#: Fixes per second of a typical GNSS log (1 to 20 Hz receivers): names the likely unit of a wrong time column.
+GPS_FIX_RATE_HZ = 10.0
+
 _ALIASES = {"lat": ("lat", "latitude"), "lon": ("lon", "longitude", "lng"), "heading": ("heading_deg", "heading")}
 
 
@@ -212,9 +223,15 @@ def _as_ns(values: np.ndarray, path: Path) -> np.ndarray:
 def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
     """Read a GPS log (CSV or Parquet; see the module docstring for its columns) into frames.
 
+    The fixes are checked (:mod:`priorkit.sources.pose_checks`): no (0, 0) fix, latitude/longitude in
+    range (saying when they look swapped), times whose rows per second fit the column's unit, one fix per
+    timestamp (exact repeats are dropped with a WARNING), and a heading that agrees with the direction of
+    travel (degrees clockwise from true north, not radians).
+
     Raises:
         LogError: missing file or column, an empty log, non-numeric or non-finite values (naming the
-            row), latitudes/longitudes out of range, or repeated timestamps.
+            row), latitudes/longitudes out of range or swapped, times in the wrong unit, one timestamp with
+            different fixes, or a heading that disagrees with the track.
     """
     path = Path(path)
     table = _read_table(path)
@@ -231,18 +248,23 @@ def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
     if lat.size == 0:
         raise LogError(f"GPS log {path} has no rows")
     check_finite({time_name: t_raw, "lat": lat, "lon": lon, "heading": heading}, path)
-    bad = np.flatnonzero((np.abs(lat) > 90) | (np.abs(lon) > 180))
-    if bad.size:
-        raise LogError(f"{path}: {_row(path, int(bad[0]))} has lat/lon out of range ({lat[bad[0]]}, {lon[bad[0]]})")
+    check_lat_lon(lat, lon, str(path), lambda r: _row(path, r))
+    declared = "nanoseconds" if time_name == "timestamp_ns" else "seconds"
+    check_time_unit(np.sort(t_raw), str(path), declared=declared, nominal_rate_hz=GPS_FIX_RATE_HZ, frame_rate_hz=rate_hz)
+    if declared == "seconds":
+        warn_if_sparse(np.sort(t_raw), str(path))
     if time_name == "timestamp_ns":
         ts = _as_ns(table[time_name], path)
     else:
         ts = np.round(t_raw * _TIME_COLUMNS[time_name]).astype(np.int64)
     order = np.argsort(ts, kind="stable")
     ts, lat, lon, heading = ts[order], lat[order], lon[order], heading[order]
-    dup = np.flatnonzero(np.diff(ts) == 0)
-    if dup.size:
-        raise LogError(f"{path}: timestamp {int(ts[dup[0]])} appears more than once; each fix needs its own time")
+    keep = dedupe_timestamps(
+        ts, np.column_stack([lat, lon, heading]), ("lat", "lon", "heading_deg"), str(path),
+        lambda i: _row(path, int(order[i])),
+    )
+    ts, lat, lon, heading = ts[keep], lat[keep], lon[keep], heading[keep]
+    check_heading(heading, lat, lon, str(path))
     crs = transverse_mercator_crs(float(lat[0]), float(lon[0]), name="tmerc@first-fix")
     frame_index, frame_t, pick = select_frames(ts, rate_hz)
     x, y = crs.to_metric(lon[pick], lat[pick])

@@ -36,6 +36,7 @@ from priorkit.geometry.projection import NUSCENES_ORIGINS, LogCRS, nuscenes_loca
 from priorkit.geometry.se2 import yaw_from_quaternion_wxyz
 from priorkit.sources.hd_map import HdMap, rings_of
 from priorkit.sources.logs import LogFrames, select_frames
+from priorkit.sources.pose_checks import check_quaternion_norms, check_time_unit, dedupe_timestamps
 
 __all__ = [
     "read_nuscenes_scenes",
@@ -50,6 +51,11 @@ NUSCENES_ATTRIBUTION = "nuScenes data, CC BY-NC-SA 4.0 (Motional)"
 _TABLES = ("scene", "sample", "sample_data", "ego_pose", "log")
 _LIDAR = "LIDAR_TOP"
 _ARC_STEP_M = 0.5
+#: Key frames (samples) per second of a nuScenes scene, and how far off it a scene's rate may be before its
+#: times are taken to be in another unit than microseconds (a wrong unit is off by 1,000 or more).
+KEYFRAME_RATE_HZ = 2.0
+_KEYFRAME_RATE_SLACK = 20.0
+_POSE_NAMES = ("x_m", "y_m", "qw", "qx", "qy", "qz")
 
 
 def nuscenes_map_path(dataroot: str | Path, location: str) -> Path:
@@ -80,6 +86,27 @@ def _by_token(records: list[dict[str, Any]], path: Path) -> dict[str, dict[str, 
         return {r["token"]: r for r in records}
     except (KeyError, TypeError):
         raise LogError(f"{path}: a record has no 'token'") from None
+
+
+def _ego_poses(sds: list[dict[str, Any]], poses: dict[str, dict[str, Any]], where: str) -> tuple[np.ndarray, np.ndarray]:
+    """The ego poses of sample_data records: xy [N, 2] metres in the map frame, rotations [N, 4] (w, x, y, z).
+
+    Raises:
+        LogError: a pose is missing or malformed, non-finite, or its rotation is not a unit quaternion.
+    """
+    try:
+        recs = [poses[sd["ego_pose_token"]] for sd in sds]
+        xy = np.array([p["translation"][:2] for p in recs], dtype=np.float64).reshape(-1, 2)
+        q = np.array([p["rotation"] for p in recs], dtype=np.float64).reshape(-1, 4)
+    except (KeyError, TypeError, ValueError, IndexError):
+        raise LogError(f"{where}: an ego_pose is missing from ego_pose.json or lacks translation / rotation") from None
+    if not (np.isfinite(xy).all() and np.isfinite(q).all()):
+        raise LogError(f"{where}: an ego_pose has a non-finite translation or rotation")
+    check_quaternion_norms(
+        q, f"{where}, ego_pose.json", lambda i: f"ego_pose {recs[i].get('token')}",
+        timestamps=np.array([int(r.get("timestamp", -1)) for r in recs], dtype=np.int64),
+    )
+    return xy, q
 
 
 def official_scene_splits(version: str) -> dict[str, str] | None:
@@ -169,29 +196,43 @@ def read_nuscenes_scenes(
             tok = samples[tok].get("next") or None
             if len(chain) > 100_000:
                 raise LogError(f"{where}: its sample chain does not end (a 'next' loop)")
+        try:
+            sample_us = np.sort(np.array([float(samples[s]["timestamp"]) for s in chain], dtype=np.float64))
+        except (KeyError, TypeError, ValueError):
+            raise LogError(f"{where}: a sample of its chain has no numeric timestamp in sample.json") from None
+        check_time_unit(
+            sample_us, f"{where}, sample.json", declared="microseconds", nominal_rate_hz=KEYFRAME_RATE_HZ,
+            max_rate_hz=KEYFRAME_RATE_HZ * _KEYFRAME_RATE_SLACK, min_rate_hz=KEYFRAME_RATE_HZ / _KEYFRAME_RATE_SLACK,
+            frame_rate_hz=rate_hz,
+        )
         if rate_hz is None:
             sds = []
             for s in chain:
                 if s not in key_sd:
                     raise LogError(f"{where}: sample {s} has no {_LIDAR} key-frame sample_data")
                 sds.append(key_sd[s])
-            frame_index = np.arange(len(sds), dtype=np.int64)
             ts = np.array([int(samples[s]["timestamp"]) * 1000 for s in chain], dtype=np.int64)
+            order = np.argsort(ts, kind="stable")
+            xyz, q = _ego_poses([sds[i] for i in order], poses, where)
+            keep = dedupe_timestamps(
+                ts[order], np.hstack([xyz, q]), _POSE_NAMES, f"{where}, sample.json",
+                lambda i: f"sample {chain[int(order[i])]}",
+            )
+            ts, xyz, q = ts[order][keep], xyz[keep], q[keep]
+            sds = [sds[int(order[i])] for i in keep]
+            frame_index = np.arange(len(sds), dtype=np.int64)
         else:
             all_sd = sorted((sd for s in chain for sd in sweeps_by_sample.get(s, [])), key=lambda r: int(r["timestamp"]))
             sd_ts = np.array([int(r["timestamp"]) * 1000 for r in all_sd], dtype=np.int64)
-            keep = np.concatenate([[True], np.diff(sd_ts) > 0]) if sd_ts.size else np.zeros(0, bool)
-            all_sd = [r for r, k in zip(all_sd, keep) if k]
+            xyz_all, q_all = _ego_poses(all_sd, poses, where)
+            keep = dedupe_timestamps(
+                sd_ts, np.hstack([xyz_all, q_all]), _POSE_NAMES, f"{where}, sample_data.json",
+                lambda i: f"sample_data {all_sd[i].get('token')}",
+            )
             frame_index, ts, pick = select_frames(sd_ts[keep], rate_hz)
-            sds = [all_sd[i] for i in pick]
-        try:
-            pose_recs = [poses[sd["ego_pose_token"]] for sd in sds]
-            xyz = np.array([p["translation"][:2] for p in pose_recs], dtype=np.float64).reshape(-1, 2)
-            q = np.array([p["rotation"] for p in pose_recs], dtype=np.float64).reshape(-1, 4)
-        except (KeyError, TypeError, ValueError, IndexError):
-            raise LogError(f"{where}: an ego_pose is missing from ego_pose.json or lacks translation / rotation") from None
-        if not (np.isfinite(xyz).all() and np.isfinite(q).all()):
-            raise LogError(f"{where}: an ego_pose has a non-finite translation or rotation")
+            rows = keep[pick]
+            sds = [all_sd[i] for i in rows]
+            xyz, q = xyz_all[rows], q_all[rows]
         yaw = yaw_from_quaternion_wxyz(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
         lon, lat = crs.to_lonlat(xyz[:, 0], xyz[:, 1])
         split = None if splits is None else splits.get(name)
