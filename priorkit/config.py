@@ -191,6 +191,14 @@ class FramesConfig:
         return self.rate_hz if self.rate_hz is not None else DEFAULT_RATE_HZ[self.source]
 
 
+#: Default ``[sd] max_missing_node_fraction``: the most holes per road way-node reference an OSM extract may
+#: have (a hole: a node reference inside a way, or in a way with no located node, that the file holds no
+#: node for). Complete extracts have none (the Pittsburgh demo: 0 of 108,866; a cut without complete ways,
+#: tests/data/kouvola.osm.pbf: 0 holes, its 446 missing references all at ways' ends); losing 2 % of the
+#: Pittsburgh nodes at random gives about 0.9 % holes, 20 % gives 9.6 %.
+DEFAULT_MAX_MISSING_NODE_FRACTION = 0.01
+
+
 @dataclass(frozen=True)
 class SdConfig:
     """The SD vector and SD raster priors (OpenStreetMap).
@@ -198,7 +206,10 @@ class SdConfig:
     Exactly one of ``osm`` (a local ``.osm.pbf`` / ``.osm`` / ``.osm.bz2``) or ``overpass`` (an Overpass
     API endpoint URL, fetched and cached by ``priorkit fetch``). ``line_width_m``: drawn road thickness
     in the SD raster, metres. ``antialias``: draw with anti-aliasing (off by default, so every drawn pixel
-    has exactly its class colour).
+    has exactly its class colour). ``max_missing_node_fraction``: refuse an extract with more holes (node
+    references inside road ways that the file has no node for) per road way-node reference than this
+    (0..1; see :data:`DEFAULT_MAX_MISSING_NODE_FRACTION`). It decides whether a run may start, not what
+    its shards hold, so it is not part of the config hash.
     """
 
     osm: Path | None = None
@@ -206,6 +217,7 @@ class SdConfig:
     line_width_m: float = 1.5
     antialias: bool = False
     overpass_tile_deg: float = 0.1
+    max_missing_node_fraction: float = DEFAULT_MAX_MISSING_NODE_FRACTION
 
     def __post_init__(self) -> None:
         if (self.osm is None) == (self.overpass is None):
@@ -217,6 +229,10 @@ class SdConfig:
             raise ConfigError(f"[sd] line_width_m must be positive, got {self.line_width_m!r}")
         if not self.overpass_tile_deg > 0:
             raise ConfigError(f"[sd] overpass_tile_deg must be positive, got {self.overpass_tile_deg!r}")
+        if not 0.0 <= self.max_missing_node_fraction <= 1.0:
+            raise ConfigError(
+                f"[sd] max_missing_node_fraction must be within [0, 1], got {self.max_missing_node_fraction!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -370,7 +386,7 @@ class RunConfig:
 
 #: Settings that change how data is fetched, not the shards: left out of the config hash.
 _FETCH_ONLY = {
-    "sd": ("overpass_tile_deg",),
+    "sd": ("overpass_tile_deg", "max_missing_node_fraction"),  # the latter: whether a run may start
     "satellite": ("requests_per_second", "max_concurrency", "timeout_s", "max_retries"),
 }
 

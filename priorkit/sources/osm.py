@@ -4,6 +4,13 @@
 arrays (coordinates + offsets, the GeoArrow layout) with their SD class. :func:`project_roads` moves
 them into a log's metric CRS and builds a :class:`RoadNetwork`: a segment table and a shapely STRtree over
 short chunks of consecutive segments, so a frame's work is one index query and a clip.
+
+Road ways whose nodes the file lacks are counted (:attr:`OsmRoads.missing_node_refs`) and reported with a
+WARNING. A missing run at a way's end is what an extract cut without complete ways leaves at its edge
+(the road ends short there); a missing run between located nodes, or a way with no located node, is a
+hole no cut makes. :func:`read_osm_roads` refuses an extract whose holes exceed
+``[sd] max_missing_node_fraction`` of its road way-node references: its roads would be broken into
+pieces everywhere, not just at the edge.
 """
 
 from __future__ import annotations
@@ -18,12 +25,13 @@ import osmium
 import osmium.version
 import shapely
 
+from priorkit.config import DEFAULT_MAX_MISSING_NODE_FRACTION
 from priorkit.errors import OsmError
 from priorkit.geometry.polylines import segments_of
 from priorkit.geometry.projection import LogCRS
 from priorkit.schemas import SD_CLASS_NAMES, osm_highway_class
 
-__all__ = ["OsmRoads", "RoadNetwork", "read_osm_roads", "project_roads", "OSM_ATTRIBUTION"]
+__all__ = ["OsmRoads", "RoadNetwork", "read_osm_roads", "check_missing_nodes", "project_roads", "OSM_ATTRIBUTION"]
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +52,13 @@ class OsmRoads:
     way split at nodes without a location gives several pieces with one id). ``bounds_lonlat``: the
     extract's coverage (min_lon, min_lat, max_lon, max_lat), from the file header, else from its nodes
     (``bounds_source`` says which). ``skipped_short``: way pieces with under two located nodes, skipped;
-    ``dropped``: ways dropped as not roads on the ground; ``split_missing``: ways split at nodes without a
-    location.
+    ``dropped``: ways dropped as not roads on the ground; ``split_missing``: road ways with at least one
+    node reference the file has no location for (they are split there or end short).
+
+    Node references of the road ways: ``way_node_refs`` in all, ``missing_node_refs`` without a location
+    (``missing_nodes`` distinct node ids), of which ``hole_node_refs`` are holes (between located nodes of
+    a way, or in a way with no located node); the rest are at a way's end, as a cut without complete ways
+    leaves them.
     """
 
     path: Path
@@ -58,6 +71,15 @@ class OsmRoads:
     skipped_short: int
     dropped: int
     split_missing: int
+    way_node_refs: int = 0
+    missing_node_refs: int = 0
+    missing_nodes: int = 0
+    hole_node_refs: int = 0
+
+    @property
+    def hole_fraction(self) -> float:
+        """Holes per road way-node reference (0 for an extract without road ways)."""
+        return self.hole_node_refs / self.way_node_refs if self.way_node_refs else 0.0
 
     @property
     def count(self) -> int:
@@ -79,6 +101,11 @@ class OsmRoads:
             "bounds_source": self.bounds_source,
             "skipped_short": self.skipped_short,
             "dropped_not_roads": self.dropped,
+            "ways_missing_nodes": self.split_missing,
+            "way_node_refs": self.way_node_refs,
+            "missing_node_refs": self.missing_node_refs,
+            "missing_nodes": self.missing_nodes,
+            "hole_node_refs": self.hole_node_refs,
             "reader": f"pyosmium {osmium.version.pyosmium_release}",
             "attribution": [OSM_ATTRIBUTION],
         }
@@ -114,20 +141,48 @@ def _read_cached(path_str: str, size: int, mtime_ns: int) -> OsmRoads:
     return _read(Path(path_str))
 
 
-def read_osm_roads(path: str | Path) -> OsmRoads:
+def read_osm_roads(path: str | Path, max_missing_node_fraction: float = DEFAULT_MAX_MISSING_NODE_FRACTION) -> OsmRoads:
     """Parse the road ways of an OSM extract (cached per file identity within a process).
 
     Only ways with a ``highway`` tag are read; those that are not roads on the ground are dropped (see
     ``schemas/classes.json``). A way whose nodes lack locations is split at them; pieces with under two
-    points are skipped and counted.
+    points are skipped and counted. Missing nodes are reported once per file with a WARNING.
+
+    Args:
+        max_missing_node_fraction: the most holes (missing node references between located nodes of a
+            way, or in a way with none) per road way-node reference accepted (``[sd]
+            max_missing_node_fraction``); checked on every call, the parse is cached.
 
     Raises:
-        OsmError: the file is missing, empty, truncated or not an OSM file.
+        OsmError: the file is missing, empty, truncated or not an OSM file, or it has more holes than
+            ``max_missing_node_fraction`` allows.
     """
     path = Path(path)
     _check_path(path)
     st = path.stat()
-    return _read_cached(str(path.resolve()), st.st_size, st.st_mtime_ns)
+    roads = _read_cached(str(path.resolve()), st.st_size, st.st_mtime_ns)
+    check_missing_nodes(roads, max_missing_node_fraction)
+    return roads
+
+
+def check_missing_nodes(roads: OsmRoads, max_missing_node_fraction: float = DEFAULT_MAX_MISSING_NODE_FRACTION) -> None:
+    """Refuse an extract whose road ways have more holes than ``max_missing_node_fraction`` of their node
+    references allows (see :class:`OsmRoads`).
+
+    Raises:
+        OsmError: naming the file and the counts, saying the extract looks broken and how to re-export it.
+    """
+    if roads.hole_fraction <= max_missing_node_fraction:
+        return
+    raise OsmError(
+        f"OSM extract {roads.path} looks broken: {roads.hole_node_refs:,} of the {roads.way_node_refs:,} node "
+        f"references of its road ways ({roads.hole_fraction:.1%}) are holes, nodes inside a way that the file "
+        f"does not hold ({roads.split_missing:,} road ways lack nodes), above [sd] max_missing_node_fraction = "
+        f"{max_missing_node_fraction:g}: its roads would be cut into pieces throughout. This is usually an "
+        "extract cut without complete ways, or a filter that kept ways but dropped their nodes: re-export it "
+        "with complete ways (osmium extract --strategy complete_ways, osmconvert --complete-ways, Overpass "
+        "`(._;>;); out;`), or raise max_missing_node_fraction to accept it"
+    )
 
 
 def _read(path: Path) -> OsmRoads:
@@ -137,6 +192,8 @@ def _read(path: Path) -> OsmRoads:
     classes: list[int] = []
     way_ids: list[int] = []
     skipped = dropped = split = 0
+    refs = missing_refs = holes = road_ways = 0
+    missing_ids: set[int] = set()
     try:
         header_box = _header_box(path)
         processor = (
@@ -151,20 +208,30 @@ def _read(path: Path) -> OsmRoads:
             if cls is None:
                 dropped += 1
                 continue
+            road_ways += 1
             run = 0
             kept_before, skipped_before = len(counts), skipped
             missing = False
+            located = False  # a located node seen in this way
+            gap = 0  # missing references since the last located one
             for node in way.nodes:
+                refs += 1
                 loc = node.location
                 if loc.valid():
                     lon.append(loc.lon)
                     lat.append(loc.lat)
                     run += 1
+                    holes += gap if located else 0  # a gap between located nodes is a hole; a leading one is a cut end
+                    located, gap = True, 0
                     continue
                 missing = True
+                missing_refs += 1
+                gap += 1
+                missing_ids.add(node.ref)
                 skipped += _close_run(run, counts, classes, way_ids, lon, lat, cls, way.id)
                 run = 0
             skipped += _close_run(run, counts, classes, way_ids, lon, lat, cls, way.id)
+            holes += 0 if located else gap  # a way with no located node at all is lost, not cut
             split += missing
             if len(counts) == kept_before and skipped == skipped_before:
                 skipped += 1  # a way with no located node at all
@@ -192,11 +259,23 @@ def _read(path: Path) -> OsmRoads:
         skipped_short=skipped,
         dropped=dropped,
         split_missing=split,
+        way_node_refs=refs,
+        missing_node_refs=missing_refs,
+        missing_nodes=len(missing_ids),
+        hole_node_refs=holes,
     )
     log.info(
         "read %d road ways from %s (%d dropped as not roads, %d pieces skipped as too short, %d split at "
         "nodes without location)", roads.count, path.name, dropped, skipped, split,
     )
+    if missing_refs:
+        log.warning(
+            "OSM extract %s: %d of %d road ways reference %d node(s) the file does not hold (%d of %d node "
+            "references, %.2f%%: %d at a way's end, %d holes inside ways); those roads end short or are split there%s",
+            path.name, split, road_ways, len(missing_ids),
+            missing_refs, refs, 100.0 * missing_refs / refs, missing_refs - holes, holes,
+            "; the extract looks cut without complete ways (osmium extract --strategy complete_ways)" if not holes else "",
+        )
     return roads
 
 

@@ -77,13 +77,17 @@ def test_ways_filtered_split_and_counted(tmp_path):
         (7, [10, 11], {"building": "yes"}),  # not a highway
         (8, [11], {"highway": "footway"}),  # one node only
     ]
-    roads = read_osm_roads(_write_osm(tmp_path / "crafted.osm", nodes, ways))
+    crafted = _write_osm(tmp_path / "crafted.osm", nodes, ways)
+    with pytest.raises(OsmError, match="looks broken: 2 of the 15 node references"):
+        read_osm_roads(crafted)  # 2 holes in 15 road way-node references: refused by default
+    roads = read_osm_roads(crafted, max_missing_node_fraction=0.2)  # accepted: split at the holes
     assert roads.way_id.tolist() == [1, 2, 2, 6]
     assert [SD_CLASS_NAMES[c] for c in roads.sd_class] == ["primary", "residential", "residential", "other"]
     assert np.diff(roads.offsets).tolist() == [3, 2, 3, 2]
     assert roads.dropped == 2
     assert roads.skipped_short == 3  # two one-point pieces of way 3, and way 8
     assert roads.split_missing == 2
+    assert (roads.way_node_refs, roads.missing_node_refs, roads.missing_nodes, roads.hole_node_refs) == (15, 2, 2, 2)
     assert roads.bounds_source == "header"
 
 
