@@ -51,18 +51,19 @@ def osm_roads_for_log(config: RunConfig, frames: "LogFrames") -> tuple[OsmRoads 
     ``config.sd`` must be set (the SD priors are configured).
 
     Raises:
-        InputError: the configured extract is missing or malformed.
+        InputError: the configured extract is missing or malformed, or has more holes than ``[sd]
+            max_missing_node_fraction`` allows.
     """
     sd = config.sd
     if sd is None:
         raise ValueError("osm_roads_for_log needs a config with an [sd] section")
     if sd.osm is not None:
-        return read_osm_roads(sd.osm), None
+        return read_osm_roads(sd.osm, sd.max_missing_node_fraction), None
     path = merged_path(sd.overpass, log_bbox_lonlat(frames, config.window), config.cache.dir, sd.overpass_tile_deg)
     if not path.exists():
         log.warning("log %s: %s has not been fetched from %s; run `priorkit fetch`", frames.log_id, path.name, sd.overpass)
         return None, OSM_NOT_FETCHED
-    return read_osm_roads(path), None
+    return read_osm_roads(path, sd.max_missing_node_fraction), None
 
 
 _PROJECTED: dict[tuple[int, LogCRS], tuple[OsmRoads, RoadNetwork]] = {}

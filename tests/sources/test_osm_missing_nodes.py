@@ -79,10 +79,11 @@ def test_threshold_setting():
     assert looser.config_hash() == config.config_hash()
 
 
-def _demo_config_with(tmp_path: Path, osm: Path) -> Path:
+def _demo_config_with(tmp_path: Path, osm: Path, max_fraction: float | None = None) -> Path:
     text = (ROOT / "examples/pittsburgh/demo.toml").read_text()
     text = text.replace('"data/', f'"{ROOT / "examples/pittsburgh/data"}/')
-    text = text.replace(f'osm = "{ROOT / "examples/pittsburgh/data"}/pittsburgh.osm.pbf"', f'osm = "{osm}"')
+    setting = "" if max_fraction is None else f"\nmax_missing_node_fraction = {max_fraction}"
+    text = text.replace(f'osm = "{ROOT / "examples/pittsburgh/data"}/pittsburgh.osm.pbf"', f'osm = "{osm}"{setting}')
     cfg = tmp_path / "demo-holes.toml"
     cfg.write_text(text)
     return cfg
@@ -97,3 +98,19 @@ def test_extract_and_plan_refuse_a_broken_extract(tmp_path):
     assert not any((tmp_path / "out").glob("*.parquet"))
     (entry,) = priorkit.plan(config)
     assert "pittsburgh-holes.osm.pbf looks broken" in entry["error"]
+
+
+def test_plan_and_extract_follow_the_configured_threshold(tmp_path):
+    # Looser than the default: plan reads the extract with 9.6 % holes.
+    broken = bad.write_osm_without_nodes(bad.PITTSBURGH_OSM, tmp_path / "pittsburgh-holes.osm.pbf")
+    (entry,) = priorkit.plan(load_config(_demo_config_with(tmp_path, broken, max_fraction=0.2)))
+    assert "error" not in entry and entry["sd"]["osm"] == "pittsburgh-holes.osm.pbf"
+    # Stricter than the default: 1 % of the nodes removed (0.4 % holes) passes 0.01 but not 0.001.
+    damaged = bad.write_osm_without_nodes(bad.PITTSBURGH_OSM, tmp_path / "pittsburgh-1pc.osm.pbf", fraction=0.01)
+    assert 0.001 < read_osm_roads(damaged).hole_fraction < 0.01
+    config = load_config(_demo_config_with(tmp_path, damaged, max_fraction=0.001))
+    (entry,) = priorkit.plan(config)
+    assert "max_missing_node_fraction = 0.001" in entry["error"]
+    report = priorkit.extract(config, tmp_path / "out")
+    assert not report.ok
+    assert any("pittsburgh-1pc.osm.pbf looks broken" in f["error"] for f in report.failures)
