@@ -1,19 +1,35 @@
 """Loopback servers for the fetch tests: an XYZ tile server and an Overpass-compatible server.
 
-Both are ``http.server`` in a daemon thread on 127.0.0.1, port 0 (the OS picks), with fault injection:
+Both are ``http.server`` in a daemon thread on 127.0.0.1 only, port 0 (the OS picks), with fault injection:
 ``server.faults[key]`` is a list of faults served (and consumed) in order before the normal answer,
-``server.always[key]`` a fault served on every request. Faults: ``"429"`` (with ``Retry-After:
-server.retry_after``), ``"500"``, ``"503"``, ``"504"``, ``"stall"`` (no answer for ``server.stall_s``),
-``"truncate"`` (half the body, then the connection is closed), ``"notimage"`` (an HTML body with status
-200), ``"401"``, ``"403"``, ``"404"``, ``"remark"`` (Overpass: 200 with a runtime-error remark).
-``server.log`` records every request as (path, query dict, monotonic time).
+``server.always[key]`` a fault served on every request. Faults:
+
+- ``"429"`` (with ``Retry-After: server.retry_after``), ``"500"``, ``"502"``, ``"503"``, ``"504"``,
+  ``"401"``, ``"403"``, ``"404"``;
+- ``"stall"``: no answer for ``server.stall_s``, then the normal one;
+- ``"drip"``: headers at once (with the true Content-Length), then the body one byte every
+  ``server.drip_s`` seconds; ``"drip_head"``: the status line and headers themselves dripped that way;
+- ``"truncate"``: half the body, then the connection is closed;
+- ``"oversize"``: a 200 declaring ``server.oversize_bytes`` (Content-Length) and streaming zeros;
+  ``"oversize_nolength"``: the same without Content-Length (the body ends when the connection closes);
+- ``"bomb"``: a 200 whose body is :func:`bomb_png` (a ~110 KB PNG declaring 30,000 x 30,000 px);
+- ``"notimage"``: an HTML body with status 200;
+- ``"remark"`` (Overpass): 200 with a runtime-error remark.
+
+Bounded: a server answers at most ``max_requests`` requests (then 503 and the connection closed), and
+shuts itself down ``lifetime_s`` seconds after it started; stalls, drips and streams stop when it closes
+(and a drip or stream after ``slow_max_s``). ``server.log`` records every request as (path, query dict,
+monotonic time).
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import threading
 import time
 import urllib.parse
+import zlib
 from collections import defaultdict
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -23,7 +39,7 @@ from xml.sax.saxutils import quoteattr
 import cv2
 import numpy as np
 
-__all__ = ["TileServer", "OverpassServer", "coord_tile_png", "decode_coord_image", "load_highways"]
+__all__ = ["TileServer", "OverpassServer", "coord_tile_png", "decode_coord_image", "load_highways", "bomb_png"]
 
 
 # ------------------------------------------------------------------------------------ test imagery
@@ -46,6 +62,30 @@ def coord_tile_png(z: int, x: int, y: int, tile_size_px: int) -> bytes:
     return buf.tobytes()
 
 
+@functools.lru_cache(maxsize=4)
+def bomb_png(side_px: int = 30_000) -> bytes:
+    """A decompression bomb: a valid 1-bit palette PNG of ``side_px`` x ``side_px`` black pixels.
+
+    30,000 px: about 110 KB on disk, 2.7 GB once decoded to 8-bit BGR (what ``cv2.imdecode`` makes).
+    Built row by row with zlib (never holds the raw image); about 0.3 s, cached.
+    """
+    import struct
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", side_px, side_px, 1, 3, 0, 0, 0)  # 1 bit, palette
+    row = b"\x00" * (1 + (side_px + 7) // 8)  # filter byte 0 + packed pixels
+    comp = zlib.compressobj(9)
+    parts = []
+    block = row * 1000
+    for start in range(0, side_px, 1000):
+        parts.append(comp.compress(block if side_px - start >= 1000 else row * (side_px - start)))
+    parts.append(comp.flush())
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"PLTE", b"\x00\x00\x00\xff\xff\xff")
+            + chunk(b"IDAT", b"".join(parts)) + chunk(b"IEND", b""))
+
+
 def decode_coord_image(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of :func:`coord_tile_png` on an RGB array: (gx mod 4096, gy mod 4096) per pixel."""
     r = rgb[..., 0].astype(np.int64)
@@ -58,17 +98,27 @@ def decode_coord_image(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class _Base:
-    def __init__(self) -> None:
+    def __init__(self, max_requests: int = 5_000, lifetime_s: float = 300.0) -> None:
         self.faults: dict[object, list[str]] = defaultdict(list)
         self.always: dict[object, str] = {}
         self.log: list[tuple[str, dict[str, str], float]] = []
         self.retry_after = "1"
         self.stall_s = 2.0
+        self.drip_s = 1.5  # seconds between two bytes of a "drip"
+        self.slow_max_s = 60.0  # a drip or an oversize stream gives up after this long
+        self.oversize_bytes = 400 * 1024 * 1024
         self.delay_s = 0.0  # added to every normal answer (to observe concurrency)
+        self.max_requests = max_requests
+        self.lifetime_s = lifetime_s
+        self.requests = 0
+        self.bytes_sent = 0  # body bytes written by "oversize" streams
         self.in_flight = 0
         self.max_in_flight = 0
         self._lock = threading.Lock()
         self._closing = threading.Event()
+        self._closed = False
+        self._timer = threading.Timer(lifetime_s, self.close)
+        self._timer.daemon = True
         owner = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -95,16 +145,23 @@ class _Base:
 
     def __enter__(self):
         self._thread.start()
+        self._timer.start()  # stops by itself, whatever the test does
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
     def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
         self._closing.set()
+        self._timer.cancel()
         self.httpd.shutdown()
         self.httpd.server_close()
-        self._thread.join(timeout=5)
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout=5)
 
     def requests_for(self, fragment: str) -> int:
         """How many requests had ``fragment`` in their path."""
@@ -151,6 +208,43 @@ class _Base:
             h.wfile.write(body[: len(body) // 2])
             h.wfile.flush()
             h.close_connection = True
+        elif fault == "drip":
+            body = good()
+            h.send_response(200)
+            h.send_header("Content-Type", ctype)
+            h.send_header("Content-Length", str(len(body)))
+            h.end_headers()
+            h.wfile.flush()
+            self._drip(h, body)
+        elif fault == "drip_head":
+            body = good()
+            head = (f"HTTP/1.1 200 OK\r\nContent-Type: {ctype}\r\nContent-Length: {len(body)}\r\n\r\n").encode()
+            if self._drip(h, head):
+                with contextlib.suppress(OSError):
+                    h.wfile.write(body)
+            h.close_connection = True
+        elif fault in ("oversize", "oversize_nolength"):
+            h.send_response(200)
+            h.send_header("Content-Type", ctype)
+            if fault == "oversize":
+                h.send_header("Content-Length", str(self.oversize_bytes))
+            else:
+                h.send_header("Connection", "close")
+            h.end_headers()
+            block = b"\x00" * 65536
+            left, t_end = self.oversize_bytes, time.monotonic() + self.slow_max_s
+            try:
+                while left > 0 and not self._closing.is_set() and time.monotonic() < t_end:
+                    n = min(left, len(block))
+                    h.wfile.write(block[:n])
+                    left -= n
+                    with self._lock:
+                        self.bytes_sent += n
+            except OSError:  # the client hung up: what a capped reader does
+                pass
+            h.close_connection = True
+        elif fault == "bomb":
+            self._send(h, 200, bomb_png(), "image/png")
         elif fault == "notimage":
             self._send(h, 200, b"<html><body>Service temporarily unavailable</body></html>", "text/html")
         elif fault == "remark":
@@ -162,11 +256,32 @@ class _Base:
         else:  # pragma: no cover - a typo in a test
             raise ValueError(f"unknown fault {fault!r}")
 
+    def _drip(self, h: BaseHTTPRequestHandler, data: bytes) -> bool:
+        """Write ``data`` one byte every ``drip_s``; False if cut short (closing, client gone, time up)."""
+        t_end = time.monotonic() + self.slow_max_s
+        try:
+            for i in range(len(data)):
+                if self._closing.wait(self.drip_s if i else 0.0) or time.monotonic() > t_end:
+                    h.close_connection = True
+                    return False
+                h.wfile.write(data[i : i + 1])
+                h.wfile.flush()
+        except OSError:
+            h.close_connection = True
+            return False
+        return True
+
     def _track(self, h: BaseHTTPRequestHandler, body: bytes) -> None:
         with self._lock:
+            self.requests += 1
+            over = self.requests > self.max_requests
             self.in_flight += 1
             self.max_in_flight = max(self.max_in_flight, self.in_flight)
         try:
+            if over:  # the budget is spent: refuse, whatever the test asked for
+                h.close_connection = True
+                self._send(h, 503, b"test server request budget exhausted", "text/plain", {"Connection": "close"})
+                return
             self._handle(h, body)
         finally:
             with self._lock:
@@ -184,8 +299,14 @@ class TileServer(_Base):
     tiles answered 404.
     """
 
-    def __init__(self, make_tile: Callable[[int, int, int, int], bytes] = coord_tile_png, token: str | None = None):
-        super().__init__()
+    def __init__(
+        self,
+        make_tile: Callable[[int, int, int, int], bytes] = coord_tile_png,
+        token: str | None = None,
+        max_requests: int = 5_000,
+        lifetime_s: float = 300.0,
+    ):
+        super().__init__(max_requests=max_requests, lifetime_s=lifetime_s)
         self.make_tile = make_tile
         self.token = token
         self.no_coverage: set[tuple[int, int, int]] = set()
