@@ -243,17 +243,29 @@ def render(out_dir: Path = typer.Argument(..., help="An output folder of `priork
 def fetch(
     config: Path = CONFIG,
     token: Optional[str] = typer.Option(
-        None, "--token", help="Tile provider access token (default: $MAPBOX_ACCESS_TOKEN). Never stored or logged."
+        None, "--token", help="Tile provider access token (default: $MAPBOX_ACCESS_TOKEN, preferred: a command-line "
+        "argument is visible to other users in the process list). Never stored or logged."
+    ),
+    refresh_missing: bool = typer.Option(
+        False, "--refresh-missing", help="Ask again for tiles the server answered 404 for (the dated .404 markers)."
     ),
     as_json: bool = typer.Option(False, "--json", help="Print what was fetched as JSON lines."),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:
-    """Fill the cache: OSM from the Overpass API and satellite tiles. The only command that uses the network."""
+    """Fill the cache: OSM from the Overpass API and satellite tiles. The only command that uses the network.
+
+    Exit 1 when any tile failed, was rejected (not an image, not the tile size, too large) or was not
+    fetched; everything else fetched stays cached.
+    """
+    import dataclasses
+
     from priorkit.pipeline import fetch as run_fetch
 
     _logging(verbose, quiet)
     cfg = _load(config)
+    if refresh_missing and cfg.satellite is not None:
+        cfg = cfg.replace(satellite=dataclasses.replace(cfg.satellite, refresh_not_found_after_days=0.0))
     token = token or os.environ.get("MAPBOX_ACCESS_TOKEN") or None
     with _progress(quiet, "fetch") as bar:
         tasks: dict[str, Any] = {}
@@ -263,7 +275,22 @@ def fetch(
                 tasks[what] = bar.add_task(what, total=total, rate="")
             bar.update(tasks[what], completed=done, total=total, rate=f"{per_s:,.1f} {what}/s")
 
-        summary = run_fetch(cfg, token=token, progress=on_progress)
+        class _Waiting(logging.Handler):
+            """Shows the fetch engine's long waits (WARNING records with ``priorkit_wait``) on the bar."""
+
+            def emit(self, record: logging.LogRecord) -> None:
+                wait = getattr(record, "priorkit_wait", None)
+                if wait:
+                    if "tiles" not in tasks:
+                        tasks["tiles"] = bar.add_task("tiles", total=None, rate="")
+                    bar.update(tasks["tiles"], rate=f"waiting for the server ({wait['host']}, {wait['seconds']:.0f} s)")
+
+        waiting = _Waiting()
+        logging.getLogger("priorkit.fetch").addHandler(waiting)
+        try:
+            summary = run_fetch(cfg, token=token, progress=on_progress)
+        finally:
+            logging.getLogger("priorkit.fetch").removeHandler(waiting)
     for entry in summary.logs:
         if as_json:
             typer.echo(json.dumps(entry))
@@ -274,11 +301,17 @@ def fetch(
             if "tiles" in entry:
                 t = entry["tiles"]
                 parts.append(f"tiles: {t['done']} fetched, {t['cached_before']} already cached, "
-                             f"{t['not_found']} without coverage, {len(t['failed'])} failed")
-            out.print(" ".join(parts) if len(parts) > 1 else parts[0] + " nothing to fetch", highlight=False)
+                             f"{t['not_found']} without coverage, {len(t['failed'])} failed"
+                             + (f" ({t['rejected']} rejected)" if t.get("rejected") else ""))
+            out.print(" ".join(parts) if len(parts) > 1 else parts[0] + " nothing to fetch", highlight=False, soft_wrap=True)
     if summary.failures:
         first = summary.failures[0]
         _fail(f"{len(summary.failures)} failure(s); first: {first['what']}: {first['error']}")
+    unfinished = [e for e in summary.logs if e.get("tiles") and (e["tiles"]["failed"] or e["tiles"]["cancelled"])]
+    if unfinished:  # whatever the orchestration reports: a rejected or failed tile is never exit 0
+        t = unfinished[0]["tiles"]
+        _fail(f"tiles of log {unfinished[0]['log_id']}: {len(t['failed'])} failed, {t['cancelled']} not fetched; "
+              "rerun `priorkit fetch` to retry them")
 
 
 @app.command()

@@ -290,6 +290,12 @@ class SatelliteConfig:
     ``tiles``: a preset name (``mapbox-satellite``, ``esri-world-imagery``), an URL template with
     ``{z}``, ``{x}``, ``{y}`` and optional ``{scale}``, ``mbtiles:PATH`` or ``dir:PATH``. The access token
     is read from ``MAPBOX_ACCESS_TOKEN`` or ``--token``, never from this file.
+
+    Fetch-only (not in the config hash): ``timeout_s`` is the total time one request may take (connect,
+    headers and body), ``max_tile_bytes`` caps one tile's body (bytes), ``max_wait_s`` caps any single
+    wait between attempts (seconds: backoff, or a server's ``Retry-After``; a server asking for longer
+    stops the fetch rather than being asked again early), ``refresh_not_found_after_days`` asks again for
+    tiles the server answered 404 for that many days ago (None: never; ``fetch --refresh-missing``: now).
     """
 
     tiles: str = "mapbox-satellite"
@@ -300,6 +306,9 @@ class SatelliteConfig:
     max_concurrency: int = 4
     timeout_s: float = 20.0
     max_retries: int = 5
+    max_tile_bytes: int = 4 * 1024 * 1024
+    max_wait_s: float = 120.0
+    refresh_not_found_after_days: float | None = None
 
     def __post_init__(self) -> None:
         if self.encoding not in ("jpeg", "png"):
@@ -313,6 +322,15 @@ class SatelliteConfig:
                 raise ConfigError(f"[satellite] {name} must be positive, got {getattr(self, name)!r}")
         if self.max_concurrency < 1 or self.max_retries < 0:
             raise ConfigError("[satellite] max_concurrency must be >= 1 and max_retries >= 0")
+        if not self.max_tile_bytes >= 1024:
+            raise ConfigError(f"[satellite] max_tile_bytes must be at least 1024 (bytes), got {self.max_tile_bytes!r}")
+        if not self.max_wait_s >= 0:
+            raise ConfigError(f"[satellite] max_wait_s must be >= 0 (seconds), got {self.max_wait_s!r}")
+        if self.refresh_not_found_after_days is not None and not self.refresh_not_found_after_days >= 0:
+            raise ConfigError(
+                "[satellite] refresh_not_found_after_days must be >= 0 (days), got "
+                f"{self.refresh_not_found_after_days!r}"
+            )
 
 
 OUTPUT_FORMATS = ("parquet", "mcap")
@@ -387,7 +405,10 @@ class RunConfig:
 #: Settings that change how data is fetched, not the shards: left out of the config hash.
 _FETCH_ONLY = {
     "sd": ("overpass_tile_deg", "max_missing_node_fraction"),  # the latter: whether a run may start
-    "satellite": ("requests_per_second", "max_concurrency", "timeout_s", "max_retries"),
+    "satellite": (
+        "requests_per_second", "max_concurrency", "timeout_s", "max_retries", "max_tile_bytes", "max_wait_s",
+        "refresh_not_found_after_days",
+    ),
 }
 
 

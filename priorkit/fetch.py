@@ -4,10 +4,12 @@
   would send (URLs with the token redacted). No network.
 - :func:`fetch_tiles` downloads what is missing into the on-disk cache: bounded concurrency, a rate limit,
   retries with exponential backoff and jitter on 429 / 5xx / timeouts / truncated bodies (honouring
-  ``Retry-After``), a 401 / 403 stops everything at once (:class:`AuthError`, no retry storm), a 404 is
-  recorded as no coverage, a body that does not decode as an image is never cached. Every tile is written
-  atomically as it arrives, so an interrupted fetch loses nothing finished and a rerun fetches only the
-  rest.
+  ``Retry-After`` up to ``[satellite] max_wait_s``; long waits are logged at WARNING with the host), a
+  401 / 403 stops everything at once (:class:`AuthError`, no retry storm), a 404 is recorded as no coverage
+  (with its date; ``refresh_not_found_after_days`` asks again), a body that is not a tile (not an image,
+  a header declaring another size, over ``max_tile_bytes``) is rejected and never cached. Each request has
+  a total deadline (``timeout_s``). Every tile is written atomically as it arrives, so an interrupted
+  fetch loses nothing finished and a rerun fetches only the rest (and removes its ``.part`` files).
 - :func:`overpass_osm_path` / :func:`fetch_overpass`: OpenStreetMap highways for a bbox from an Overpass
   endpoint, one request at a time, cached (see :mod:`priorkit.sources.overpass`).
 
@@ -17,6 +19,7 @@ exception or plan.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import random
 import threading
@@ -36,7 +39,7 @@ from priorkit.priors.satellite import frame_corners_lonlat
 from priorkit.sources import overpass as _overpass
 from priorkit.sources.tiles import (
     HttpTileSource,
-    NotAnImageError,
+    RejectedTileError,
     TileCache,
     TileSpec,
     TransientTileError,
@@ -56,6 +59,7 @@ __all__ = [
     "fetch_overpass",
     "RateLimiter",
     "backoff_delay",
+    "WAIT_NOTICE_S",
 ]
 
 log = logging.getLogger(__name__)
@@ -199,6 +203,10 @@ def plan_tiles(
 
 # -------------------------------------------------------------------------------------------- fetching
 
+#: A wait between attempts longer than this (seconds) is shown at WARNING (the default level), naming
+#: the host; shorter ones at INFO.
+WAIT_NOTICE_S = 5.0
+
 
 @dataclass(frozen=True)
 class FetchReport:
@@ -206,8 +214,14 @@ class FetchReport:
 
     ``done``: tiles downloaded and cached by this call; ``cached_before``: tiles already cached (or
     recorded 404) before it; ``not_found``: new 404s recorded (no coverage); ``failed``: (tile, reason)
-    for tiles given up on (retries exhausted, not an image, unexpected status); ``cancelled``: tiles not
-    attempted because the fetch stopped (a 401 / 403); ``requests_sent``; ``retries``; ``elapsed_s``.
+    for tiles given up on (retries exhausted, rejected, unexpected status, a wait over ``max_wait_s``);
+    ``rejected``: how many of ``failed`` were bodies refused as tiles (not an image, not the expected
+    size, over ``max_tile_bytes``: never cached, never retried); ``refused``: tiles whose request the
+    server refused (401 / 403); ``cancelled``: tiles left unfinished because the fetch stopped (a 401 /
+    403, or a server asking for a wait over ``max_wait_s``); ``requests_sent``; ``retries``;
+    ``elapsed_s``; ``not_found_retried``: recorded 404s asked again (``refresh_not_found_after_days``);
+    ``partial_removed``: ``.part`` files of a killed fetch removed; ``longest_wait_s``: the longest wait
+    between attempts.
     """
 
     done: int
@@ -220,11 +234,16 @@ class FetchReport:
     elapsed_s: float
     tiles_per_s: float = 0.0
     messages: tuple[str, ...] = field(default=())
+    rejected: int = 0
+    refused: int = 0
+    not_found_retried: int = 0
+    partial_removed: int = 0
+    longest_wait_s: float = 0.0
 
     @property
     def ok(self) -> bool:
         """True when every tile needed is now cached or recorded as no coverage."""
-        return not self.failed and self.cancelled == 0
+        return not self.failed and self.cancelled == 0 and self.refused == 0
 
     def to_json(self) -> dict[str, Any]:
         """JSON-able summary (for ``priorkit fetch``)."""
@@ -233,9 +252,14 @@ class FetchReport:
             "cached_before": self.cached_before,
             "not_found": self.not_found,
             "failed": [{"tile": list(t), "reason": r} for t, r in self.failed],
+            "rejected": self.rejected,
+            "refused": self.refused,
             "cancelled": self.cancelled,
             "requests_sent": self.requests_sent,
             "retries": self.retries,
+            "not_found_retried": self.not_found_retried,
+            "partial_removed": self.partial_removed,
+            "longest_wait_s": round(self.longest_wait_s, 3),
             "elapsed_s": round(self.elapsed_s, 3),
             "tiles_per_s": round(self.tiles_per_s, 2),
         }
@@ -253,10 +277,13 @@ class RateLimiter:
         self._lock = threading.Lock()
         self._stop = stop or threading.Event()
 
-    def pause_until(self, t: float) -> None:
-        """No acquisition before monotonic time ``t``."""
+    def pause_until(self, t: float) -> bool:
+        """No acquisition before monotonic time ``t``. True if this extends the pause by more than 1 s
+        (so a pause that several workers report at once is announced once)."""
         with self._lock:
+            extends = t > self._next + 1.0
             self._next = max(self._next, t)
+        return extends
 
     def acquire(self) -> bool:
         """Wait for a slot; False if the stop event was set meanwhile."""
@@ -281,6 +308,7 @@ class _Counter:
         self.lock = threading.Lock()
         self.requests = 0
         self.retries = 0
+        self.longest_wait_s = 0.0
 
 
 def fetch_tiles(
@@ -292,16 +320,29 @@ def fetch_tiles(
     *,
     backoff_base_s: float = 1.0,
     backoff_max_s: float = 60.0,
-    retry_after_max_s: float = 600.0,
+    retry_after_max_s: float | None = None,
     seed: int | None = None,
+    on_wait: Callable[[str, float], None] | None = None,
 ) -> FetchReport:
     """Download the plan's missing tiles into the cache.
 
     ``progress(finished, total, tiles_per_s)`` is called from the calling thread after each tile is
     settled (cached, 404, failed). Concurrency ``cfg.max_concurrency``, ``cfg.requests_per_second``,
-    ``cfg.timeout_s`` per request, ``cfg.max_retries`` retries per tile. ``backoff_*`` and
-    ``retry_after_max_s`` tune the waits (tests make them tiny). Local sources and a fully cached plan send
-    nothing and need no token.
+    ``cfg.timeout_s`` total per request, bodies capped at ``cfg.max_tile_bytes``, ``cfg.max_retries``
+    retries per tile. A tile's size is read from its header before it is decoded: a tile that is not
+    ``cfg.tile_size_px`` square (a decompression bomb), not an image or too large is rejected (never
+    cached, never retried, reported in ``failed`` and counted in ``rejected``).
+
+    Waits: exponential backoff from ``backoff_base_s`` up to ``min(backoff_max_s, cfg.max_wait_s)``, or the
+    server's ``Retry-After`` (a pause of every worker). A server asking for more than ``retry_after_max_s``
+    (default ``cfg.max_wait_s``) stops the fetch: the tiles left are reported cancelled, to be fetched by a
+    later run. Every wait over :data:`WAIT_NOTICE_S` is logged at WARNING with the host (never the query or
+    token) and passed to ``on_wait(host, seconds)`` (called from a worker thread), e.g. for a progress bar.
+    Tests make the waits tiny.
+
+    Recorded 404s older than ``cfg.refresh_not_found_after_days`` are asked again. ``.part`` files of a
+    killed fetch are removed first (when no other fetch of this source runs). Local sources and a fully
+    cached plan send nothing and need no token.
 
     Raises:
         AuthError: the server answered 401 / 403 (or a token is needed and none was given). Tiles fetched
@@ -312,19 +353,46 @@ def fetch_tiles(
     if spec.kind != "http":
         return FetchReport(0, len(plan.tiles), 0, (), 0, 0, 0, 0.0)
     cache = TileCache(Path(cache_dir), spec)
-    todo = [t for t in plan.tiles if cache.status(*t) == "missing"]
+    refresh_s = None if cfg.refresh_not_found_after_days is None else cfg.refresh_not_found_after_days * 86400.0
+    now = time.time()
+    todo: list[Tile] = []
+    retried = 0
+    for t in plan.tiles:
+        st = cache.status(*t)
+        if st == "missing":
+            todo.append(t)
+        elif st == "not_found" and refresh_s is not None:
+            since = cache.not_found_since(*t)
+            if since is None or now - since >= refresh_s:
+                todo.append(t)
+                retried += 1
     cached_before = len(plan.tiles) - len(todo)
     if not todo:
         return FetchReport(0, cached_before, 0, (), 0, 0, 0, time.monotonic() - start)
-    with secret_registered(token):
-        source = HttpTileSource(spec, token=token, timeout_s=cfg.timeout_s)
+    wait_cap = float(cfg.max_wait_s if retry_after_max_s is None else retry_after_max_s)
+    with secret_registered(token), cache.fetch_lock(list(plan.tiles)) as removed:
+        if removed:
+            log.info("removed %d .part file(s) left by an interrupted fetch in %s", removed, cache.root)
+        source = HttpTileSource(spec, token=token, timeout_s=cfg.timeout_s, max_tile_bytes=cfg.max_tile_bytes)
         try:
-            return _run_fetch(
+            report = _run_fetch(
                 cfg, todo, cache, source, cached_before, progress, start,
-                backoff_base_s, backoff_max_s, retry_after_max_s, random.Random(seed), token,
+                backoff_base_s, min(backoff_max_s, float(cfg.max_wait_s)), wait_cap, random.Random(seed), token,
+                on_wait,
             )
+        except AuthError as exc:
+            rep = getattr(exc, "report", None)
+            if rep is not None:
+                exc.report = dataclasses.replace(rep, not_found_retried=retried, partial_removed=removed or 0)  # type: ignore[attr-defined]
+            raise
         finally:
             source.close()
+    return dataclasses.replace(report, not_found_retried=retried, partial_removed=removed or 0)
+
+
+def _detail(message: str, shown: str) -> str:
+    """An error message without its leading URL (for lines that name the host only)."""
+    return message[len(shown) + 2:] if message.startswith(shown + ": ") else "request failed"
 
 
 def _run_fetch(
@@ -340,13 +408,27 @@ def _run_fetch(
     retry_after_max_s: float,
     rng: random.Random,
     token: str | None,
+    on_wait: Callable[[str, float], None] | None,
 ) -> FetchReport:
     stop = threading.Event()
     limiter = RateLimiter(cfg.requests_per_second, stop)
     counter = _Counter()
     rng_lock = threading.Lock()
     auth_message: list[str] = []
+    stop_message: list[str] = []
     ts = source.spec.tile_size_px
+    host = source.host
+
+    def announce(delay: float, what: str) -> None:
+        with counter.lock:
+            counter.longest_wait_s = max(counter.longest_wait_s, delay)
+        if delay > WAIT_NOTICE_S:
+            log.warning("waiting %.0f s for %s: %s", delay, host, what,
+                        extra={"priorkit_wait": {"host": host, "seconds": delay}})
+            if on_wait is not None:
+                on_wait(host, delay)
+        else:
+            log.info("waiting %.2f s for %s: %s", delay, host, what)
 
     def one(tile: Tile) -> tuple[str, str]:
         z, x, y = tile
@@ -372,31 +454,49 @@ def _run_fetch(
                 last = redact(str(exc), token)
                 if attempt == cfg.max_retries:
                     break
+                detail = _detail(last, shown)
                 if exc.retry_after_s is not None:
-                    delay = min(exc.retry_after_s, retry_after_max_s)
-                    limiter.pause_until(time.monotonic() + delay)
+                    delay = exc.retry_after_s
+                    if delay > retry_after_max_s:
+                        msg = (
+                            f"{host} asked to wait {delay:.0f} s before the next request ({detail}, Retry-After), "
+                            f"more than [satellite] max_wait_s = {retry_after_max_s:g} s: fetch stopped without "
+                            "asking again early; rerun priorkit fetch later (or raise max_wait_s)"
+                        )
+                        with counter.lock:
+                            first = not stop_message
+                            if first:
+                                stop_message.append(msg)
+                        if first:
+                            log.warning("%s", msg)
+                        stop.set()
+                        return "failed", msg
+                    if limiter.pause_until(time.monotonic() + delay):
+                        announce(delay, f"{detail} with Retry-After; every request pauses, then the fetch resumes")
                 else:
                     with rng_lock:
                         delay = backoff_delay(attempt, backoff_base_s, backoff_max_s, rng)
-                log.info("retrying %s in %.2f s (%s)", shown, delay, last)
+                    announce(delay, f"tile {z}/{x}/{y}: {detail}; retry {attempt + 1} of {cfg.max_retries}")
                 if stop.wait(delay):
                     return "cancelled", "stopped"
                 continue
+            except RejectedTileError as exc:
+                return "rejected", redact(str(exc), token)
             except FetchError as exc:
                 return "failed", redact(str(exc), token)
             if body is None:
                 cache.put_not_found(z, x, y, shown)
                 return "not_found", ""
             try:
-                decode_tile(body, ts, shown)
-            except NotAnImageError as exc:
-                return "failed", redact(str(exc), token)
+                decode_tile(body, ts, shown)  # header first: a bomb is rejected before any decoding
+            except RejectedTileError as exc:
+                return "rejected", redact(str(exc), token)
             cache.put(z, x, y, body)
             return "done", ""
         return "failed", f"gave up after {cfg.max_retries + 1} attempt(s): {last}"
 
     total = len(todo)
-    done = not_found = cancelled = finished = 0
+    done = not_found = cancelled = finished = refused = rejected = 0
     failed: list[tuple[Tile, str]] = []
     workers = max(1, int(cfg.max_concurrency))
     pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="priorkit-fetch")
@@ -418,9 +518,14 @@ def _run_fetch(
                     done += 1
                 elif outcome == "not_found":
                     not_found += 1
-                elif outcome == "failed":
+                elif outcome in ("failed", "rejected"):
+                    if outcome == "rejected":
+                        rejected += 1
+                        reason = f"rejected: {reason}"
                     failed.append((tile, reason))
                     log.warning("tile %s failed: %s", tile, reason)
+                elif outcome == "auth":
+                    refused += 1
                 else:
                     cancelled += 1
                 if progress is not None:
@@ -449,12 +554,16 @@ def _run_fetch(
         retries=counter.retries,
         elapsed_s=elapsed,
         tiles_per_s=(done + not_found) / elapsed if elapsed > 0 else 0.0,
-        messages=tuple(auth_message),
+        messages=tuple(auth_message + stop_message),
+        rejected=rejected,
+        refused=refused,
+        longest_wait_s=counter.longest_wait_s,
     )
     if auth_message:
         err = AuthError(
-            f"{auth_message[0]}. Fetch stopped: {done} tile(s) fetched before the refusal are cached, "
-            f"{report.cancelled} not attempted; rerun priorkit fetch with a valid token to get the rest"
+            f"{auth_message[0]}. Fetch stopped after {counter.requests} request(s), {refused} of them refused: "
+            f"{done} tile(s) fetched before the refusal are cached, {cancelled} not fetched; rerun priorkit "
+            "fetch with a valid token to get the rest"
         )
         err.report = report  # type: ignore[attr-defined]
         raise err

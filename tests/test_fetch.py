@@ -244,7 +244,9 @@ def test_401_stops_at_once_with_a_token_message(tmp_path):
         assert "good-token-123" not in msg
         assert len(server.log) == 4  # three tiles and one refusal: no retry, no storm
         rep = info.value.report
-        assert rep.done == 3 and rep.cancelled == n - 3
+        # the message and the report count what was sent: 4 requests, 1 refused, the rest not fetched
+        assert rep.done == 3 and rep.refused == 1 and rep.cancelled == n - 4 and rep.requests_sent == 4
+        assert "after 4 request(s), 1 of them refused" in msg and f"{n - 4} not fetched" in msg
         assert _plan(cfg, tmp_path, n=4).cached == 3  # nothing finished is lost
         # with concurrency, at most the requests in flight see the 401
         server.always.clear()

@@ -32,7 +32,7 @@ from typing import Callable
 import requests
 
 from priorkit.errors import CacheError, FetchError
-from priorkit.sources.tiles import atomic_write, parse_retry_after, user_agent
+from priorkit.sources.tiles import atomic_write, parse_retry_after, url_host, user_agent
 
 __all__ = ["QUERY", "build_query", "split_bbox", "merged_path", "fetch", "merge_osm_xml"]
 
@@ -191,7 +191,11 @@ def _request(
         else:
             d = min(backoff_max_s, backoff_base_s * 2.0**attempt)
             delay = d / 2.0 + rng.uniform(0.0, d / 2.0)
-        log.info("Overpass %s bbox %s: %s; retrying in %.2f s", endpoint, bbox, last, delay)
+        if delay > 5.0:  # a long wait is shown at the default level, naming the host only
+            log.warning("waiting %.0f s for %s (Overpass: %s)", delay, url_host(endpoint), last,
+                        extra={"priorkit_wait": {"host": url_host(endpoint), "seconds": delay}})
+        else:
+            log.info("Overpass %s bbox %s: %s; retrying in %.2f s", endpoint, bbox, last, delay)
         time.sleep(delay)
     raise FetchError(
         f"{endpoint}: Overpass failed for bbox {bbox} after {max_retries + 1} attempts ({last}); try again "

@@ -15,33 +15,50 @@ token::
 
     CACHE/tiles/<provider>/<tileset>/<z>/<x>/<y><scale>.<format>          tile bytes as served
     CACHE/tiles/<provider>/<tileset>/<z>/<x>/<y><scale>.<format>.sha256   sha256 (hex) of those bytes
-    CACHE/tiles/<provider>/<tileset>/<z>/<x>/<y><scale>.<format>.404      the server has no tile there
+    CACHE/tiles/<provider>/<tileset>/<z>/<x>/<y><scale>.<format>.404      the server has no tile there (JSON:
+                                                                          status, redacted URL, UTC date)
 
-Every file is written to a temporary name and renamed; the ``.sha256`` file is written last, so an entry
-without it is incomplete and is fetched again.
+Every file is written to a temporary name (``.<name>.<random>.part``) and renamed; the ``.sha256`` file is
+written last, so an entry without it is incomplete and is fetched again. ``.part`` files left by a killed
+fetch are removed by the next fetch (:meth:`TileCache.remove_partial`, under the cache's fetch lock).
+
+Hostile tiles: a tile's pixel size is read from its header (PNG ``IHDR``, JPEG ``SOF``, WebP ``VP8``/
+``VP8L``/``VP8X``; :func:`tile_image_size`) before anything is decoded, and a tile that is not the expected
+size is rejected, so a 100 KB PNG declaring 30,000 x 30,000 px never allocates its 2.7 GB. HTTP bodies are
+streamed with a byte cap (``[satellite] max_tile_bytes``) and every request has a total deadline
+(``[satellite] timeout_s``), not only a per-read timeout.
 """
 
 from __future__ import annotations
 
 import contextlib
+import datetime as _dt
 import email.utils
 import hashlib
+import io
 import json
 import logging
 import os
 import re
+import socket
 import sqlite3
+import struct
 import tempfile
 import threading
 import time
 import urllib.parse
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Protocol, runtime_checkable
+from typing import Any, Iterator, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 import requests
+import urllib3.connection
+import urllib3.connectionpool
+import urllib3.exceptions
+from requests.adapters import HTTPAdapter
 
 from priorkit.errors import AuthError, CacheError, ConfigError, FetchError
 
@@ -54,7 +71,13 @@ __all__ = [
     "DirTileSource",
     "TileCache",
     "TransientTileError",
+    "RejectedTileError",
     "NotAnImageError",
+    "TileSizeError",
+    "TileTooLargeError",
+    "DEFAULT_MAX_TILE_BYTES",
+    "tile_image_size",
+    "check_tile_header",
     "NOT_FOUND",
     "MISSING",
     "parse_tile_source",
@@ -63,6 +86,7 @@ __all__ = [
     "decode_tile",
     "redact",
     "secret_registered",
+    "url_host",
     "user_agent",
 ]
 
@@ -326,23 +350,188 @@ def user_agent() -> str:
 
 # ------------------------------------------------------------------------------------------- decoding
 
+#: Default cap on one tile's body, bytes (``[satellite] max_tile_bytes``). A 512 px RGBA PNG holds at most
+#: about 1 MiB of pixels; 4 MiB leaves room for metadata and poor compression.
+DEFAULT_MAX_TILE_BYTES = 4 * 1024 * 1024
 
-class NotAnImageError(FetchError):
-    """A tile body that does not decode as an image of the expected size (never cached, never retried)."""
+
+class RejectedTileError(FetchError):
+    """A body that is not a usable tile (never cached, never retried). ``reason``: the short, per-kind
+    absent reason a prior records for a frame that needed it."""
+
+    reason = "tile is not a usable image"
+
+
+class NotAnImageError(RejectedTileError):
+    """A tile body that does not decode as an image (never cached, never retried)."""
+
+    reason = "tile is not a decodable image"
+
+
+class TileSizeError(NotAnImageError):
+    """A tile whose header declares another pixel size than the source's tile size (rejected before decoding)."""
+
+    reason = "tile is not the expected size"
+
+
+class TileTooLargeError(RejectedTileError):
+    """A response body over ``[satellite] max_tile_bytes`` (the download is cut off at the cap)."""
+
+    reason = "tile is larger than max_tile_bytes"
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: JPEG start-of-frame markers (baseline, extended, progressive, lossless; Huffman and arithmetic).
+_JPEG_SOF = frozenset((0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF))
+#: PNG chunks a tile decode needs; every other (ancillary) chunk is dropped before libpng sees it, so its
+#: warnings ("iCCP: known incorrect sRGB profile", ...) never reach the terminal. OpenCV ignores them.
+_PNG_KEEP = frozenset((b"IHDR", b"PLTE", b"tRNS", b"IDAT", b"IEND"))
+
+
+def tile_image_size(data: bytes) -> tuple[str, int, int] | None:
+    """``(format, width_px, height_px)`` from an image's header, without decoding; None if unrecognised.
+
+    Reads PNG (``IHDR``), JPEG (the first ``SOFn`` marker), WebP (``VP8 ``, ``VP8L``, ``VP8X``), else
+    falls back to Pillow's lazy ``Image.open`` (header only, when Pillow is installed). A header that
+    claims to be one of these formats but is cut short or malformed gives None.
+    """
+    if data.startswith(_PNG_SIGNATURE):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            return None
+        w, h = struct.unpack(">II", data[16:24])
+        return "png", w, h
+    if data.startswith(b"\xff\xd8"):
+        return _jpeg_size(data)
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return _webp_size(data)
+    return _pillow_size(data)
+
+
+def _jpeg_size(data: bytes) -> tuple[str, int, int] | None:
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:  # standalone markers
+            i += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
+            return None
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if length < 2:
+            return None
+        if marker in _JPEG_SOF:
+            if i + 9 > n:
+                return None
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return "jpeg", w, h
+        i += 2 + length
+    return None
+
+
+def _webp_size(data: bytes) -> tuple[str, int, int] | None:
+    kind = data[12:16]
+    if kind == b"VP8 " and len(data) >= 30 and data[23:26] == b"\x9d\x01\x2a":
+        w, h = struct.unpack("<HH", data[26:30])
+        return "webp", w & 0x3FFF, h & 0x3FFF
+    if kind == b"VP8L" and len(data) >= 25 and data[20] == 0x2F:
+        (bits,) = struct.unpack("<I", data[21:25])
+        return "webp", (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if kind == b"VP8X" and len(data) >= 30:
+        w = int.from_bytes(data[24:27], "little") + 1
+        h = int.from_bytes(data[27:30], "little") + 1
+        return "webp", w, h
+    return None
+
+
+def _pillow_size(data: bytes) -> tuple[str, int, int] | None:
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - Pillow is optional
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # DecompressionBombWarning: we check the size ourselves
+            with Image.open(io.BytesIO(data)) as im:  # lazy: reads the header only
+                w, h = im.size
+                fmt = (im.format or "image").lower()
+    except Image.DecompressionBombError:
+        return "image", 1 << 31, 1 << 31  # over Pillow's own limit: certainly not a tile
+    except Exception:  # noqa: BLE001 - anything Pillow cannot identify is not an image
+        return None
+    return fmt, int(w), int(h)
+
+
+def _strip_png_ancillary(data: bytes) -> bytes:
+    """The PNG with only the chunks a decode needs (see ``_PNG_KEEP``); unchanged if none is dropped or
+    the chunk structure is malformed (libpng then reports it as it decodes)."""
+    i, n = 8, len(data)
+    keep: list[bytes] = [data[:8]]
+    dropped = False
+    while i + 8 <= n:
+        (length,) = struct.unpack(">I", data[i : i + 4])
+        kind = data[i + 4 : i + 8]
+        end = i + 12 + length
+        if end > n:
+            return data
+        if kind in _PNG_KEEP:
+            keep.append(data[i:end])
+        else:
+            dropped = True
+        i = end
+        if kind == b"IEND":
+            break
+    return b"".join(keep) if dropped else data
+
+
+def check_tile_header(data: bytes, tile_size_px: int, where: str = "tile") -> str:
+    """The tile's format, after checking from its header alone that it is ``tile_size_px`` square.
+
+    Raises:
+        NotAnImageError: the bytes are not a recognisable image.
+        TileSizeError: the header declares another size (a decompression bomb declares e.g. 30,000 x
+            30,000 px in 100 KB); nothing has been decoded.
+    """
+    size = tile_image_size(data) if data else None
+    if size is None:
+        head = data[:40].decode("latin-1", errors="replace").replace("\n", " ")
+        raise NotAnImageError(f"{where}: the body ({len(data)} bytes, starting {head!r}) is not an image")
+    fmt, w, h = size
+    if w != tile_size_px or h != tile_size_px:
+        raise TileSizeError(
+            f"{where}: the {fmt.upper()} header declares {w}x{h} px, expected {tile_size_px}x{tile_size_px}; "
+            "rejected without decoding (set [satellite] tile_size_px to the size the source serves)"
+        )
+    return fmt
 
 
 def decode_tile(data: bytes, tile_size_px: int, where: str = "tile") -> np.ndarray:
     """Decode tile bytes to a BGR uint8 array [T, T, 3] (alpha and 16-bit depth dropped).
 
+    The size is checked from the header first (:func:`check_tile_header`), so memory stays bounded by
+    ``T x T`` pixels whatever the body declares. PNG ancillary chunks are dropped before decoding (their
+    libpng warnings never reach stderr).
+
     Raises:
-        NotAnImageError: the bytes are not an image, or not ``tile_size_px`` square.
+        NotAnImageError: the bytes are not an image.
+        TileSizeError: the image is not ``tile_size_px`` square (checked before decoding).
     """
-    arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
+    fmt = check_tile_header(data, tile_size_px, where)
+    if fmt == "png":
+        data = _strip_png_ancillary(data)
+    try:
+        arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        arr = None
     if arr is None:
         head = data[:40].decode("latin-1", errors="replace").replace("\n", " ")
-        raise NotAnImageError(f"{where}: the body ({len(data)} bytes, starting {head!r}) is not an image")
+        raise NotAnImageError(f"{where}: the body ({len(data)} bytes, starting {head!r}) does not decode as an image")
     if arr.shape[0] != tile_size_px or arr.shape[1] != tile_size_px:
-        raise NotAnImageError(
+        raise TileSizeError(
             f"{where}: the tile is {arr.shape[1]}x{arr.shape[0]} px, expected {tile_size_px}x{tile_size_px}; "
             "set [satellite] tile_size_px to the size the source serves"
         )
@@ -390,13 +579,123 @@ def parse_retry_after(value: str | None, now: float | None = None) -> float | No
     return max(0.0, when.timestamp() - (time.time() if now is None else now))
 
 
+# The connection a request is using, for the deadline watchdog (see HttpTileSource.read).
+_inflight = threading.local()
+
+
+class _Inflight:
+    """One request's connection and deadline state, shared with its watchdog timer."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.conn: Any = None
+        self.finished = False
+        self.expired = False
+
+    def expire(self) -> None:
+        """Deadline reached: shut the socket down, so a blocked read returns at once."""
+        with self.lock:
+            if self.finished:
+                return
+            self.expired = True
+            sock = getattr(self.conn, "sock", None)
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+
+
+def _tracked_request(conn: Any, send: Any, args: Any, kwargs: Any) -> None:
+    """Register ``conn`` with the request's watchdog, then connect and send (in the requesting thread).
+    A deadline that passed while connecting (no socket to shut down yet) takes effect right after."""
+    holder = getattr(_inflight, "holder", None)
+    if holder is not None:
+        with holder.lock:
+            holder.conn = conn
+    send(*args, **kwargs)
+    if holder is not None and holder.expired:
+        holder.expire()
+
+
+class _TrackedHTTPConnection(urllib3.connection.HTTPConnection):
+    def request(self, *args: Any, **kwargs: Any) -> None:
+        _tracked_request(self, super().request, args, kwargs)
+
+
+class _TrackedHTTPSConnection(urllib3.connection.HTTPSConnection):
+    def request(self, *args: Any, **kwargs: Any) -> None:
+        _tracked_request(self, super().request, args, kwargs)
+
+
+class _TrackedHTTPPool(urllib3.connectionpool.HTTPConnectionPool):
+    ConnectionCls = _TrackedHTTPConnection
+
+
+class _TrackedHTTPSPool(urllib3.connectionpool.HTTPSConnectionPool):
+    ConnectionCls = _TrackedHTTPSConnection
+
+
+class _DeadlineAdapter(HTTPAdapter):
+    """An adapter whose connections let a watchdog find the socket of the request in flight."""
+
+    _POOLS = {"http": _TrackedHTTPPool, "https": _TrackedHTTPSPool}
+
+    def init_poolmanager(self, *args: Any, **kwargs: Any) -> None:
+        super().init_poolmanager(*args, **kwargs)
+        self.poolmanager.pool_classes_by_scheme = dict(self._POOLS)
+
+    def proxy_manager_for(self, proxy: str, **proxy_kwargs: Any) -> Any:
+        manager = super().proxy_manager_for(proxy, **proxy_kwargs)
+        if hasattr(manager, "pool_classes_by_scheme"):
+            manager.pool_classes_by_scheme = dict(self._POOLS)
+        return manager
+
+
+def _is_read_timeout(exc: BaseException) -> bool:
+    """requests reports a read timeout in the body as a ConnectionError wrapping ReadTimeoutError."""
+    seen: set[int] = set()
+    stack: list[BaseException] = [exc]
+    while stack:
+        e = stack.pop()
+        if id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, urllib3.exceptions.NewConnectionError):  # a ConnectTimeoutError by inheritance only
+            continue
+        if isinstance(e, (requests.Timeout, socket.timeout, urllib3.exceptions.TimeoutError)):
+            return True
+        stack.extend(a for a in getattr(e, "args", ()) if isinstance(a, BaseException))
+        for nxt in (e.__cause__, e.__context__, getattr(e, "reason", None)):
+            if isinstance(nxt, BaseException):
+                stack.append(nxt)
+    return False
+
+
+#: Plain-http hosts already warned about receiving a token (warn once per process and host).
+_PLAIN_HTTP_WARNED: set[str] = set()
+
+
+def url_host(template: str) -> str:
+    """``host[:port]`` of an URL (template), never its path, query or user info."""
+    parts = urllib.parse.urlsplit(template.replace("{", "%7B").replace("}", "%7D"))
+    host = parts.hostname or "?"
+    return f"{host}:{parts.port}" if parts.port else host
+
+
 class HttpTileSource:
     """An XYZ tile server. ``read`` sends exactly one GET (the fetch engine retries and rate-limits).
 
-    One ``requests.Session`` per thread, with an identifying User-Agent.
+    One ``requests.Session`` per thread, with an identifying User-Agent. Each request has a total deadline
+    of ``timeout_s`` seconds (connect, headers and body together: a server dripping one byte a second is
+    cut off at the deadline) and its body is streamed with a cap of ``max_tile_bytes``.
     """
 
-    def __init__(self, spec: TileSpec, token: str | None = None, timeout_s: float = 20.0):
+    def __init__(
+        self,
+        spec: TileSpec,
+        token: str | None = None,
+        timeout_s: float = 20.0,
+        max_tile_bytes: int = DEFAULT_MAX_TILE_BYTES,
+    ):
         if spec.kind != "http":
             raise ValueError(f"{spec.name} is not an HTTP tile source")
         if spec.needs_token and not token:
@@ -406,9 +705,20 @@ class HttpTileSource:
         self.spec = spec
         self._token = token
         self.timeout_s = timeout_s
+        self.max_tile_bytes = int(max_tile_bytes)
+        self.host = url_host(spec.template)
         self._local = threading.local()
         self._sessions: list[requests.Session] = []
         self._lock = threading.Lock()
+        if token and spec.needs_token and spec.template.lower().startswith("http://"):
+            with _secrets_lock:
+                first = self.host not in _PLAIN_HTTP_WARNED
+                _PLAIN_HTTP_WARNED.add(self.host)
+            if first:
+                log.warning(
+                    "the access token is sent to %s over plain http:// (unencrypted: anyone on the network path "
+                    "can read it); use an https:// tiles template", self.host,
+                )
 
     def __repr__(self) -> str:  # never show the token
         return f"HttpTileSource({self.spec.name!r}, provider={self.spec.provider!r})"
@@ -418,6 +728,9 @@ class HttpTileSource:
         if s is None:
             s = requests.Session()
             s.headers["User-Agent"] = user_agent()
+            adapter = _DeadlineAdapter()
+            s.mount("http://", adapter)
+            s.mount("https://", adapter)
             self._local.session = s
             with self._lock:
                 self._sessions.append(s)
@@ -435,33 +748,80 @@ class HttpTileSource:
         return self.spec.url(z, x, y, None)
 
     def read(self, z: int, x: int, y: int) -> bytes | None:
-        """GET one tile.
+        """GET one tile, within ``timeout_s`` seconds in all.
 
         Returns the body (200, complete), or None (404: no coverage).
 
         Raises:
             AuthError: 401 / 403.
-            TransientTileError: 429, 5xx, timeout, connection error, truncated body.
+            TransientTileError: 429, 5xx, timeout or deadline, connection error, truncated body.
+            TileTooLargeError: the body (declared or received) exceeds ``max_tile_bytes``.
             FetchError: any other status.
         """
         url = self.spec.url(z, x, y, self._token)
         shown = self.redacted_url(z, x, y)
+        holder = _Inflight()
+        watchdog = threading.Timer(self.timeout_s, holder.expire)
+        watchdog.daemon = True
+        _inflight.holder = holder
         failure: Exception | None = None
+        status = 0
+        headers: Any = {}
+        body = b""
         try:
-            resp = self._session().get(url, timeout=(self.timeout_s, self.timeout_s))
-            body = resp.content
-        except requests.Timeout:
-            failure = TransientTileError(f"{shown}: no answer within {self.timeout_s:g} s (timeout)")
-        except (requests.exceptions.ChunkedEncodingError, requests.exceptions.ContentDecodingError):
-            failure = TransientTileError(f"{shown}: the response body was cut short (truncated)")
+            watchdog.start()
+            resp = self._session().get(url, timeout=(self.timeout_s, self.timeout_s), stream=True)
+            try:
+                status, headers = resp.status_code, resp.headers
+                cap = self.max_tile_bytes if status == 200 else 64 * 1024  # error bodies: read a little, then drop
+                declared = headers.get("Content-Length")
+                if status == 200 and declared is not None and declared.isdigit() and int(declared) > cap:
+                    failure = TileTooLargeError(
+                        f"{shown}: the server declares a {int(declared):,}-byte body, over [satellite] "
+                        f"max_tile_bytes = {cap:,}; not downloaded"
+                    )
+                else:
+                    chunks: list[bytes] = []
+                    got = 0
+                    for chunk in resp.iter_content(chunk_size=64 * 1024):
+                        got += len(chunk)
+                        if got > cap:
+                            if status == 200:
+                                failure = TileTooLargeError(
+                                    f"{shown}: the body exceeds [satellite] max_tile_bytes = {cap:,} bytes; "
+                                    "download cut off"
+                                )
+                            break
+                        chunks.append(chunk)
+                    body = b"".join(chunks)
+            finally:
+                resp.close()
         except requests.RequestException as exc:
-            failure = TransientTileError(f"{shown}: connection failed ({redact(type(exc).__name__, self._token)})")
+            if holder.expired:
+                failure = TransientTileError(
+                    f"{shown}: no complete answer within {self.timeout_s:g} s (timeout: [satellite] timeout_s is "
+                    "the total time a request may take)"
+                )
+            elif _is_read_timeout(exc):
+                failure = TransientTileError(f"{shown}: no answer within {self.timeout_s:g} s (timeout)")
+            elif isinstance(exc, (requests.exceptions.ChunkedEncodingError, requests.exceptions.ContentDecodingError)):
+                failure = TransientTileError(f"{shown}: the response body was cut short (truncated)")
+            else:
+                failure = TransientTileError(
+                    f"{shown}: connection failed ({redact(type(exc).__name__, self._token)})"
+                )
+        finally:
+            with holder.lock:
+                holder.finished = True
+            watchdog.cancel()
+            _inflight.holder = None
+        if failure is None and holder.expired:  # a body cut by the deadline may look complete: never trust it
+            failure = TransientTileError(f"{shown}: no complete answer within {self.timeout_s:g} s (timeout)")
         if failure is not None:  # raised outside the except block: no chained exception holds the URL
             raise failure
-        status = resp.status_code
         if status == 200:
-            expected = resp.headers.get("Content-Length")
-            if expected is not None and expected.isdigit() and int(expected) != len(body) and not resp.headers.get(
+            expected = headers.get("Content-Length")
+            if expected is not None and expected.isdigit() and int(expected) != len(body) and not headers.get(
                 "Content-Encoding"
             ):
                 raise TransientTileError(f"{shown}: truncated body ({len(body)} of {expected} bytes)")
@@ -475,7 +835,7 @@ class HttpTileSource:
             )
         if status == 429 or 500 <= status <= 599:
             raise TransientTileError(
-                f"{shown}: HTTP {status}", retry_after_s=parse_retry_after(resp.headers.get("Retry-After")), status=status
+                f"{shown}: HTTP {status}", retry_after_s=parse_retry_after(headers.get("Retry-After")), status=status
             )
         raise FetchError(f"{shown}: unexpected HTTP {status}; check the [satellite] tiles template")
 
@@ -561,10 +921,15 @@ class DirTileSource:
         """Nothing to close."""
 
 
-def open_tile_source(spec: TileSpec, token: str | None = None, timeout_s: float = 20.0) -> TileSource:
+def open_tile_source(
+    spec: TileSpec,
+    token: str | None = None,
+    timeout_s: float = 20.0,
+    max_tile_bytes: int = DEFAULT_MAX_TILE_BYTES,
+) -> TileSource:
     """The :class:`TileSource` for a spec (HTTP sources need ``token`` if their template has ``{token}``)."""
     if spec.kind == "http":
-        return HttpTileSource(spec, token=token, timeout_s=timeout_s)
+        return HttpTileSource(spec, token=token, timeout_s=timeout_s, max_tile_bytes=max_tile_bytes)
     if spec.kind == "mbtiles":
         return MBTilesSource(spec)
     return DirTileSource(spec)
@@ -643,12 +1008,78 @@ class TileCache:
             p.with_name(p.name + ".404").unlink()
         return p
 
-    def put_not_found(self, z: int, x: int, y: int, url_redacted: str) -> Path:
-        """Record that the server answered 404 for this tile (no coverage). Delete the file to ask again."""
+    def put_not_found(self, z: int, x: int, y: int, url_redacted: str, now: float | None = None) -> Path:
+        """Record that the server answered 404 for this tile (no coverage), with the date (UTC, ISO 8601).
+
+        ``priorkit fetch --refresh-missing`` (or ``[satellite] refresh_not_found_after_days``) asks again;
+        deleting the file does too.
+        """
         p = self.path(z, x, y)
         marker = p.with_name(p.name + ".404")
-        atomic_write(marker, (json.dumps({"status": 404, "url": url_redacted}) + "\n").encode())
+        when = _dt.datetime.fromtimestamp(time.time() if now is None else now, tz=_dt.timezone.utc)
+        record = {"status": 404, "url": url_redacted, "date": when.isoformat(timespec="seconds").replace("+00:00", "Z")}
+        atomic_write(marker, (json.dumps(record) + "\n").encode())
         return marker
+
+    def not_found_since(self, z: int, x: int, y: int) -> float | None:
+        """When the 404 of this tile was recorded (POSIX seconds), or None: no marker, or one without a
+        readable date (markers written before dates were recorded)."""
+        p = self.path(z, x, y)
+        marker = p.with_name(p.name + ".404")
+        try:
+            record = json.loads(marker.read_text())
+            date = str(record["date"]).replace("Z", "+00:00")
+            return _dt.datetime.fromisoformat(date).timestamp()
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def remove_partial(self, tiles: "Iterator[tuple[int, int, int]] | list[tuple[int, int, int]]") -> int:
+        """Delete the ``.part`` files a killed fetch left in the folders of ``tiles``; returns how many.
+
+        Only safe while no other fetch of this source is writing (:meth:`fetch_lock` sees to it).
+        """
+        folders = {self.path(z, x, 0).parent for z, x, _ in tiles}
+        removed = 0
+        for folder in sorted(folders):
+            try:
+                names = os.listdir(folder)
+            except OSError:
+                continue
+            for name in names:
+                if name.startswith(".") and name.endswith(".part"):
+                    with contextlib.suppress(FileNotFoundError):
+                        os.unlink(folder / name)
+                        removed += 1
+        return removed
+
+    @contextlib.contextmanager
+    def fetch_lock(self, tiles: list[tuple[int, int, int]]) -> Iterator[int | None]:
+        """Held by a fetch for its whole run; yields how many ``.part`` files it removed, or None.
+
+        An OS lock (``flock``) on ``<root>/.fetch.lock``, which dies with its process (a kill never leaves
+        it behind). A fetch that finds no other fetch of this source running takes it exclusively for a
+        moment, removes the ``.part`` files a killed fetch left in the folders of ``tiles`` (no one else
+        is writing), then shares it; concurrent fetches share it and remove nothing (None).
+        """
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX: no lock, no cleanup
+            yield None
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.root / ".fetch.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            removed: int | None = None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                fcntl.flock(fd, fcntl.LOCK_SH)
+            else:
+                removed = self.remove_partial(tiles)
+                fcntl.flock(fd, fcntl.LOCK_SH)
+            yield removed
+        finally:
+            os.close(fd)  # releases the lock
 
 
 def _safe(part: str) -> str:
