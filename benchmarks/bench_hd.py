@@ -11,7 +11,7 @@ one free core does.
 ``--tile-map N`` replicates the map N x N times (400 m apart) to show how each path scales with the
 map's size (the baseline intersects every element in every frame; priorkit queries an index).
 
-- priorkit: ``HdPrior.extract`` + ``GroundTruthBuilder.extract`` (one STRtree query of segment chunks,
+- priorkit: ``HdVectorPrior.extract`` + ``GroundTruthPrior.extract`` over shards of 1,000 frames (one bulk STRtree query of segment chunks,
   a vectorised transform, Liang-Barsky clip and resample per frame).
 - baseline "naive-shapely": per frame, build the rotated window polygon and ``shapely.intersection`` it
   with every map element (all boundary rings, dividers and crossing rings, as shapely lines in the log
@@ -40,8 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from priorkit.config import EgoWindow  # noqa: E402
 from priorkit.geometry.polylines import resample_pieces  # noqa: E402
 from priorkit.geometry.se2 import world_to_ego  # noqa: E402
-from priorkit.priors.ground_truth import GroundTruthBuilder  # noqa: E402
-from priorkit.priors.hd_vector import HdPrior  # noqa: E402
+from priorkit.priors.ground_truth import GroundTruthPrior  # noqa: E402
+from priorkit.priors.hd_vector import HdSource, HdVectorPrior  # noqa: E402
 from priorkit.sources.av2 import read_av2_log  # noqa: E402
 from priorkit.sources.av2_map import read_av2_map  # noqa: E402
 from priorkit.sources.lanes import lane_frames  # noqa: E402
@@ -118,23 +118,29 @@ def main() -> None:
         hd = _tiled(hd, args.tile_map)
     window = EgoWindow()
     frames = lane_frames(read_av2_map(log.map_path, log.crs), 2.0, split_val_fraction=0.0)
-    poses = [frames.pose(i % len(frames)) for i in range(args.frames)]
-    prior = HdPrior.for_log(hd, window)
-    gt = GroundTruthBuilder.for_log(hd, window)
-    for p in poses[:200]:  # warm-up
-        prior.extract(p)
-        gt.extract(p)
+    take = np.arange(args.frames) % len(frames)
+    poses = [frames.pose(i) for i in take.tolist()]
+    frames = frames.subset(take)
+    shards = np.array_split(np.arange(args.frames), max(1, args.frames // 1000))
+
+    def run() -> int:
+        # Built per round, as per log in a run: the source's one-shard crop cache starts empty.
+        source = HdSource.from_map(hd, window, frames)
+        prior, gt = HdVectorPrior(source), GroundTruthPrior(source)
+        n = 0
+        for positions in shards:
+            prior.extract(positions)
+            n += sum(e.count for e in gt.extract(positions))
+        return n
+
+    run()  # warm-up
     rounds = []
     cpu_rounds = []
     n_ours = 0
     for _ in range(args.repeat):
         t = time.perf_counter()
         tc = time.process_time()
-        n_ours = 0
-        for p in poses:
-            v, _ = prior.extract(p)
-            e = gt.extract(p)
-            n_ours += e.count
+        n_ours = run()
         rounds.append(time.perf_counter() - t)
         cpu_rounds.append(time.process_time() - tc)
     ours_s = min(rounds)

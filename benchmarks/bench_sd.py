@@ -31,7 +31,8 @@ from drive import drive_poses  # noqa: E402
 
 from priorkit.config import EgoWindow, RunConfig, FramesConfig, SdConfig  # noqa: E402
 from priorkit.geometry.projection import av2_city_crs  # noqa: E402
-from priorkit.pipeline import LogExtractor, _write_shard, shard_tasks  # noqa: E402
+from priorkit.pipeline import LogExtractor, shard_tasks  # noqa: E402
+from priorkit.pipeline.writer import write_shard  # noqa: E402
 from priorkit.priors.base import Absent, EncodedImage, VectorPrior  # noqa: E402
 from priorkit.schemas import SD_DRAW_ORDER, SD_PALETTE_RGB  # noqa: E402
 from priorkit.shards.parquet import write_parquet_shard  # noqa: E402
@@ -58,7 +59,7 @@ def run_priorkit(frames: LogFrames, out: Path, frames_per_shard: int = 1000) -> 
     t0 = time.perf_counter()
     extractor = LogExtractor.for_log(config, frames)
     for shard_index, positions in shard_tasks(frames, config.output.frames_per_shard):
-        result = _write_shard(extractor, out, shard_index, positions)
+        result = write_shard(extractor, out, shard_index, positions)
         assert result.error is None, result.error
     return time.perf_counter() - t0
 

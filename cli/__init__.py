@@ -93,6 +93,7 @@ def extract(
     executor: str = typer.Option("local", "--executor", help="local (this machine) or ray (a Ray cluster; extra `ray`)."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join (default: local or $RAY_ADDRESS)."),
     offline: bool = typer.Option(True, "--offline/--online", help="Read fetched data from the cache only (always true: extract never uses the network; run `priorkit fetch` first)."),
+    allow_missing: bool = typer.Option(False, "--allow-missing", help="Extract even where the cache lacks tiles or Overpass data (those shards are marked incomplete; a rerun after `priorkit fetch` redoes them)."),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:
@@ -125,16 +126,33 @@ def extract(
 
         report = run_extract(
             cfg, out_dir, overwrite=overwrite, workers=n_workers, executor=executor, ray_address=ray_address,
-            progress=on_progress,
+            progress=on_progress, allow_missing=allow_missing,
         )
     elapsed = time.perf_counter() - start
     if not quiet and (report.written or report.skipped or not report.failures):
+        from priorkit.shards.manifest import MANIFEST_NAME
+
+        shards_written = len({(e.log_id, e.shard_index) for e in report.written})
+        extra = "".join(
+            f"; {label} {len(items)}" for label, items in (
+                ("re-extracted damaged", report.repaired), ("re-extracted incomplete", report.redone_incomplete),
+                ("adopted files", report.adopted),
+            ) if items
+        )
         out.print(
-            f"wrote {len(report.written)} shard file(s), {report.frames_written} frames in {elapsed:.2f} s; "
-            f"skipped {len(report.skipped)} finished shard(s); manifest: {out_dir / 'manifest.json'}",
+            f"wrote {shards_written} shard(s) ({len(report.written)} file(s)), {report.frames_written} frames in "
+            f"{elapsed:.2f} s; skipped {len(report.skipped)} finished shard(s){extra}; manifest: {out_dir / MANIFEST_NAME}",
             highlight=False,
             soft_wrap=True,
         )
+        for prior, counts in report.presence.items():
+            total = sum(counts.values())
+            absent = ", ".join(f"{n} {reason}" for reason, n in sorted(counts.items(), key=lambda kv: -kv[1]) if reason != "present")
+            out.print(escape(f"  {prior}: present in {counts.get('present', 0)} of {total} frames" + (f" (absent: {absent})" if absent else "")),
+                      highlight=False, soft_wrap=True)
+        if report.incomplete_frames:
+            err.print(escape("warning: incomplete until fetched: " + ", ".join(f"{n} frames {k}" for k, n in report.incomplete_frames.items())
+                             + "; run `priorkit fetch`, then extract again"), highlight=False, soft_wrap=True)
     if report.failures:
         for f in report.failures[1:]:
             err.print(escape(f"  also failed: {f['what']}: {f['error']}"), highlight=False, soft_wrap=True)

@@ -381,8 +381,8 @@ class RunConfig:
         """sha256 (hex) of everything that decides the shards' content.
 
         Covers the window, frames, priors and output sections, with paths made relative to the config
-        file, so that a clean clone elsewhere hashes the same. The cache location, the config's own path
-        and fetch-only settings (rate limit, retries, timeouts, Overpass tiling) are excluded; no secret
+        file, so that a clean clone elsewhere hashes the same. The output formats, the cache location, the
+        config's own path and fetch-only settings (rate limit, retries, timeouts, Overpass tiling) are excluded; no secret
         is ever part of the config.
         """
         base = self.path.parent if self.path is not None else Path.cwd()
@@ -395,6 +395,8 @@ class RunConfig:
             if isinstance(payload.get(section), dict):
                 for key in keys:
                     payload[section].pop(key, None)
+        # Which files a run writes (Parquet, MCAP) is not what the priors are: a run may add a format.
+        payload["output"].pop("format", None)
         sat = payload.get("satellite")
         if isinstance(sat, dict):
             sat["tiles"] = _relative_tiles(sat["tiles"], base)

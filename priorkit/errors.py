@@ -50,3 +50,11 @@ class AuthError(FetchError):
 
 class CacheError(PriorkitError):
     """The on-disk fetch cache is unreadable or an entry fails its sha256 check."""
+
+
+class LockedError(PriorkitError):
+    """Another run holds the output folder's lock (the message names its pid and host)."""
+
+
+class MissingFetchError(PriorkitError):
+    """An extract would miss inputs that ``priorkit fetch`` has not cached (pass --allow-missing to go on)."""

@@ -77,8 +77,17 @@ def test_plan_fetch_extract_with_every_prior(tmp_path, monkeypatch):
         assert entry["satellite"]["zooms"] == [18]
         assert TOKEN not in plan.output
         out = tmp_path / "out"
-        offline = runner.invoke(app, ["extract", str(cfg), "--out", str(out)])
+        # Unfetched inputs: extract refuses to start, naming what is missing and the fetch to run.
+        refused = runner.invoke(app, ["extract", str(cfg), "--out", str(out)])
+        assert refused.exit_code == 1, refused.output
+        said = refused.output.replace("\n", "")
+        assert f"{entry['satellite']['tiles_needed']} tile(s) not cached" in said and "priorkit fetch" in said
+        assert "Overpass" in said and not list(out.glob("*.parquet"))
+        # --allow-missing: extract runs offline, records why priors are absent and says so at the end.
+        offline = runner.invoke(app, ["extract", str(cfg), "--out", str(out), "--allow-missing"])
         assert offline.exit_code == 0, offline.output
+        assert "satellite: present in 0 of 160 frames (absent: 160 tile not cached)" in offline.output
+        assert "incomplete until fetched" in offline.output
         rows = _rows(out)
         assert {r["absent_reason"]["sd"] for r in rows} == {"OSM not fetched (run priorkit fetch)"}
         assert {r["absent_reason"]["satellite"] for r in rows} == {"tile not cached"}
@@ -101,9 +110,11 @@ def test_plan_fetch_extract_with_every_prior(tmp_path, monkeypatch):
         replan = json.loads(runner.invoke(app, ["plan", str(cfg), "--json"]).stdout.strip().splitlines()[0])
         assert replan["sd"]["cached"] is True and replan["satellite"]["tiles_missing"] == 0
 
-    # Extract from the cache alone (servers are gone): every prior present in every frame.
-    done = runner.invoke(app, ["extract", str(cfg), "--out", str(out), "--overwrite"])
+    # A plain rerun from the cache alone (servers are gone) redoes exactly the incomplete shards: every
+    # prior present in every frame.
+    done = runner.invoke(app, ["extract", str(cfg), "--out", str(out)])
     assert done.exit_code == 0, done.output
+    assert "re-extracted incomplete 2" in done.output and "skipped 0" in done.output
     rows = _rows(out)
     assert len(rows) == 160
     for r in rows:

@@ -89,7 +89,7 @@ def test_mcap_only_output_inspects_renders_and_validates(tmp_path):
     out = tmp_path / "mcap"
     result = runner.invoke(app, ["extract", str(DEMO), "--out", str(out), "--format", "mcap"])
     assert result.exit_code == 0, result.output
-    assert sorted(p.suffix for p in out.iterdir() if p.name != "manifest.json") == [".mcap", ".mcap"]
+    assert sorted(p.suffix for p in out.iterdir() if p.name[0] not in "._") == [".mcap", ".mcap"]
     s = json.loads(runner.invoke(app, ["inspect", str(out), "--json"]).stdout)
     assert s["frames"] == 160 and s["formats"] == ["mcap"] and s["presence"]["sd"] == {"present": 160}
     assert runner.invoke(app, ["render", str(out), "--frame", "5", "--out", str(tmp_path / "f.png")]).exit_code == 0

@@ -209,7 +209,7 @@ def test_a_killed_run_keeps_finished_shards_and_the_rerun_finishes(tmp_path):
     )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        if (out / "manifest.json").exists() and len(load_manifest(out).shards) >= 3:
+        if (out / "_manifest.json").exists() and len(load_manifest(out).shards) >= 3:
             break
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
@@ -268,7 +268,7 @@ def test_two_logs_with_one_id_are_refused_not_mixed(tmp_path):
 def test_overwrite_repairs_a_corrupt_manifest(tmp_path):
     cfg = load_config(DEMO)
     extract(cfg, tmp_path)
-    (tmp_path / "manifest.json").write_text("{ not json")
+    (tmp_path / "_manifest.json").write_text("{ not json")
     with pytest.raises(PriorkitError, match="corrupt"):
         extract(cfg, tmp_path)
     report = extract(cfg, tmp_path, overwrite=True)

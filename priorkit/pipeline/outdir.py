@@ -1,7 +1,11 @@
 """The output folder's bookkeeping: its manifest prepared for a run, input fingerprints, finished shards.
 
-A rerun with the same config and inputs skips the shards its manifest lists; another config, another
-priorkit version or changed input files are refused (``--overwrite`` redoes everything).
+A rerun with the same config and inputs skips the shards its manifest lists, once each one's sha256 is
+checked against the manifest (a damaged shard is extracted again, and the run says so); shards whose
+frames lack a prior only because it was not fetched yet are extracted again too. Finished shards on disk
+that a killed driver never listed are adopted when their own metadata says they belong to this config.
+Another config, another priorkit version or changed input files are refused (``--overwrite`` redoes
+everything). The caller holds the folder's lock (:class:`priorkit.storage.OutputLock`) throughout.
 """
 
 from __future__ import annotations
@@ -14,11 +18,34 @@ import priorkit
 from priorkit.config import RunConfig
 from priorkit.errors import ConfigError, ShardError
 from priorkit.shards.files import sha256_of_file
-from priorkit.shards.manifest import MANIFEST_NAME, Manifest, load_manifest, shard_stem
+from priorkit.shards.manifest import (
+    LEGACY_MANIFEST_NAME,
+    MANIFEST_NAME,
+    Manifest,
+    ShardEntry,
+    incomplete_reasons,
+    load_manifest,
+    shard_stem,
+)
 from priorkit.shards.schema import SCHEMA_VERSION
 from priorkit.sources.logs import LogFrames
+from priorkit.sources.osm_log import OSM_NOT_FETCHED
+from priorkit.sources.tiles import MISSING as TILE_NOT_CACHED
 
-__all__ = ["prepare_out_dir", "run_inputs", "log_inputs", "shard_done", "fingerprint"]
+__all__ = [
+    "FETCH_REASONS",
+    "ensure_out_dir",
+    "prepare_out_dir",
+    "run_inputs",
+    "log_inputs",
+    "shard_status",
+    "adopt_shards",
+    "presence_of",
+    "fingerprint",
+]
+
+#: Absent reasons that a ``priorkit fetch`` can cure: a shard holding one is incomplete, redone by a rerun.
+FETCH_REASONS = frozenset({TILE_NOT_CACHED, OSM_NOT_FETCHED})
 
 log = logging.getLogger(__name__)
 
@@ -57,10 +84,30 @@ def log_inputs(frames: LogFrames) -> dict[str, str]:
     return {f.name: fingerprint(f) for f in files}
 
 
-def prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manifest:
+def ensure_out_dir(out_dir: Path) -> None:
+    """Create the output folder (and its parents).
+
+    Raises:
+        ConfigError: ``out_dir`` (or a folder above it) is a file, or it cannot be created.
+    """
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigError(f"--out {out_dir} is a file; pass a folder (it is created if missing)")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ConfigError(f"--out {out_dir} lies under a file; pass a folder path (it is created if missing)") from None
+    except OSError as exc:
+        raise ConfigError(f"--out {out_dir} cannot be created ({exc.strerror}); pass a folder you can write") from None
+
+
+def prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manifest:
+    """The manifest this run continues (or a fresh one), the folder cleaned of temporary leftovers.
+
+    Raises:
+        ConfigError: the folder holds shards of another config, version or input files (without
+            ``overwrite``).
+    """
+    ensure_out_dir(out_dir)
     fresh = Manifest(
         config_hash=config.config_hash(),
         priorkit_version=priorkit.__version__,
@@ -68,8 +115,8 @@ def prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manife
         inputs=run_inputs(config),
     )
     for tmp in out_dir.glob(".*.tmp-*"):
-        tmp.unlink()  # leftovers of a killed run: never complete, never listed
-    if not (out_dir / MANIFEST_NAME).exists():
+        tmp.unlink()  # leftovers of a killed run (this run holds the lock: no other is writing)
+    if not (out_dir / MANIFEST_NAME).exists() and not (out_dir / LEGACY_MANIFEST_NAME).exists():
         return fresh
     if overwrite:
         try:
@@ -102,11 +149,95 @@ def prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manife
     return old
 
 
-def shard_done(manifest: Manifest, out_dir: Path, log_id: str, shard_index: int, formats: Sequence[str]) -> bool:
+def shard_status(manifest: Manifest, out_dir: Path, log_id: str, shard_index: int, formats: Sequence[str]) -> str:
+    """Whether a shard must be (re)written: "done", "missing", "damaged" (a file's size or sha256 does
+    not match its entry) or "incomplete" (frames lack a prior that a fetch can now supply).
+
+    Hashing a 1,000-frame shard takes milliseconds (sha256 reads at about 1 GB/s); a damaged shard is
+    never trusted.
+    """
     stem = shard_stem(log_id, shard_index)
     for fmt in formats:
         entry = manifest.shards.get(f"{stem}.{fmt}")
         path = out_dir / f"{stem}.{fmt}"
-        if entry is None or not path.exists() or path.stat().st_size != entry.bytes:
-            return False
-    return True
+        if entry is None or not path.exists():
+            return "missing"
+        if path.stat().st_size != entry.bytes or sha256_of_file(path) != entry.sha256:
+            return "damaged"
+        if incomplete_reasons(entry, FETCH_REASONS):
+            return "incomplete"
+    return "done"
+
+
+def adopt_shards(manifest: Manifest, out_dir: Path, config_hash: str, log_id: str, shard_indices: Sequence[int], formats: Sequence[str]) -> list[str]:
+    """List finished shards of a log that are on disk but not in the manifest, where they belong.
+
+    A driver killed between a worker's rename and the manifest's save leaves such files. One is adopted
+    when its embedded metadata names this config hash, this log and the shard index of its name, and it
+    decodes whole; the rest are left for the run to rewrite. Returns the adopted file names.
+    """
+    adopted = []
+    for shard_index in shard_indices:
+        stem = shard_stem(log_id, shard_index)
+        for fmt in formats:
+            name = f"{stem}.{fmt}"
+            path = out_dir / name
+            if name in manifest.shards or not path.is_file():
+                continue
+            entry = _entry_from_file(path, fmt, config_hash, log_id, shard_index)
+            if entry is not None:
+                manifest.add(entry)
+                adopted.append(name)
+    return adopted
+
+
+def _entry_from_file(path: Path, fmt: str, config_hash: str, log_id: str, shard_index: int) -> ShardEntry | None:
+    """The manifest entry of a finished shard file, or None where it is not this run's or not whole."""
+    import pyarrow.compute as pc
+
+    from priorkit.shards.schema import PRESENCE_FIELDS
+
+    try:
+        if fmt == "parquet":
+            import pyarrow.parquet as pq
+
+            from priorkit.shards.schema import read_metadata
+
+            pf = pq.ParquetFile(path, page_checksum_verification=True)
+            md = read_metadata(pf.schema_arrow, str(path))
+            table = pf.read(columns=["log_id", "frame_index", "present", "absent_reason"])
+        else:
+            from priorkit.shards.mcap import read_mcap_shard
+
+            table, md = read_mcap_shard(path)
+    except Exception:  # not whole, not ours: the run rewrites it
+        return None
+    if md.get("config_hash") != config_hash or md.get("log_id") != log_id or table.num_rows == 0:
+        return None
+    if set(table.column("log_id").to_pylist()) != {log_id}:
+        return None
+    frame_index = table.column("frame_index")
+    presence = presence_of(table.column("present").to_pylist(), table.column("absent_reason").to_pylist(), PRESENCE_FIELDS)
+    return ShardEntry(
+        name=path.name,
+        format=fmt,
+        log_id=log_id,
+        shard_index=shard_index,
+        frames=table.num_rows,
+        sha256=sha256_of_file(path),
+        bytes=path.stat().st_size,
+        first_frame_index=int(pc.min(frame_index).as_py()),
+        last_frame_index=int(pc.max(frame_index).as_py()),
+        presence=presence,
+    )
+
+
+def presence_of(present: Sequence[dict], reasons: Sequence[dict], fields: Sequence[str]) -> dict[str, dict[str, int]]:
+    """``{prior: {"present" or reason: frames}}`` from a shard's ``present`` / ``absent_reason`` rows."""
+    out: dict[str, dict[str, int]] = {}
+    for p, r in zip(present, reasons):
+        for name in fields:
+            key = "present" if p[name] else (r[name] or "unknown")
+            counts = out.setdefault(name, {})
+            counts[key] = counts.get(key, 0) + 1
+    return out

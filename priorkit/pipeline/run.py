@@ -15,14 +15,15 @@ from typing import Callable
 import numpy as np
 
 from priorkit.config import RunConfig
-from priorkit.errors import ConfigError, PriorkitError
+from priorkit.errors import ConfigError, MissingFetchError, PriorkitError
 from priorkit.executors import run_tasks
 from priorkit.pipeline.frames import iter_entries, shard_tasks
-from priorkit.pipeline.outdir import log_inputs, prepare_out_dir, shard_done
+from priorkit.pipeline.outdir import FETCH_REASONS, adopt_shards, ensure_out_dir, log_inputs, prepare_out_dir, shard_status
 from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, result_from_row, set_local_writer
 from priorkit.shards.manifest import Manifest, ShardEntry, shard_stem
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import read_osm_roads
+from priorkit.storage import OutputLock
 
 __all__ = ["extract", "ExtractReport"]
 
@@ -31,18 +32,41 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class ExtractReport:
-    """The outcome of one extract run."""
+    """The outcome of one extract run.
+
+    ``written``: the shard files written now; ``skipped``: shard stems already finished (sha256 checked);
+    ``repaired``: stems whose files no longer matched the manifest and were extracted again;
+    ``redone_incomplete``: stems extracted again because a prior was missing for want of a fetch;
+    ``adopted``: finished files a killed run left unlisted, now listed; ``missing_fetch``: what the cache
+    lacked at the start (with ``allow_missing``); ``presence``: ``{prior: {"present" or reason: frames}}``
+    over every shard of the run's logs in the manifest.
+    """
 
     out_dir: Path
     written: list[ShardEntry] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     failures: list[dict[str, str]] = field(default_factory=list)
     frames_written: int = 0
+    repaired: list[str] = field(default_factory=list)
+    redone_incomplete: list[str] = field(default_factory=list)
+    adopted: list[str] = field(default_factory=list)
+    missing_fetch: dict[str, int] = field(default_factory=dict)
+    presence: dict[str, dict[str, int]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
         """True when nothing failed."""
         return not self.failures
+
+    @property
+    def incomplete_frames(self) -> dict[str, int]:
+        """``{"prior: reason": frames}`` absent for a reason that a ``priorkit fetch`` would cure."""
+        return {
+            f"{prior}: {reason}": n
+            for prior, counts in self.presence.items()
+            for reason, n in counts.items()
+            if reason in FETCH_REASONS
+        }
 
 
 def extract(
@@ -54,12 +78,14 @@ def extract(
     executor: str = "local",
     ray_address: str | None = None,
     progress: Callable[[int, int], None] | None = None,
+    allow_missing: bool = False,
 ) -> ExtractReport:
     """Write every configured log's shards and the manifest into ``out_dir``.
 
-    A log that cannot be read, or a shard that fails, is reported in the manifest's ``failures`` and in the
-    returned report; the rest of the run goes on. A rerun with the same config skips the shards already
-    listed; ``overwrite`` redoes everything.
+    The run holds ``out_dir``'s lock throughout (a second run into it fails at once). A log that cannot be
+    read, or a shard that fails, is reported in the manifest's ``failures`` and in the returned report; the
+    rest of the run goes on. A rerun with the same config skips the shards already listed whose sha256
+    still matches; ``overwrite`` redoes everything.
 
     Args:
         workers: processes (local) or concurrent Ray workers.
@@ -68,18 +94,45 @@ def extract(
             on storage every node can write).
         ray_address: the Ray cluster to join (None: a local one, or the one ``RAY_ADDRESS`` names).
         progress: called as ``progress(frames_done_now, frames_total_known)`` after each shard.
+        allow_missing: go on when the cache lacks tiles or Overpass data that the frames need (those
+            frames' priors are absent, "tile not cached"; their shards are marked incomplete and a rerun
+            after ``priorkit fetch`` extracts them again). Without it such a run is refused up front.
+
+    Raises:
+        LockedError: another run holds ``out_dir``.
+        MissingFetchError: the cache lacks fetched inputs (without ``allow_missing``).
+        ConfigError: ``out_dir`` holds another config's shards, or is not a folder.
     """
     out_dir = Path(out_dir)
     if executor not in ("local", "ray"):
         raise ConfigError(f"executor must be \"local\" or \"ray\", got {executor!r}")
     if config.sd is not None and config.sd.osm is not None:
-        read_osm_roads(config.sd.osm)  # a missing or broken extract fails the run once, up front
+        # A missing or broken extract fails the run once, up front.
+        read_osm_roads(config.sd.osm, config.sd.max_missing_node_fraction)
+    ensure_out_dir(out_dir)
+    with OutputLock(out_dir, "extract"):
+        return _extract_locked(config, out_dir, overwrite, workers, executor, ray_address, progress, allow_missing)
+
+
+def _extract_locked(
+    config: RunConfig,
+    out_dir: Path,
+    overwrite: bool,
+    workers: int,
+    executor: str,
+    ray_address: str | None,
+    progress: Callable[[int, int], None] | None,
+    allow_missing: bool,
+) -> ExtractReport:
     manifest = prepare_out_dir(out_dir, config, overwrite)
     report = ExtractReport(out_dir=out_dir)
     state = _RunState(manifest, report, out_dir, progress)
     frames_by_log: dict[str, LogFrames] = {}
     entries: dict[str, str] = {}
     tasks: list[tuple[str, int, np.ndarray]] = []
+    config_hash = config.config_hash()
+    formats = config.output.format
+    run_logs: list[str] = []
     for entry, item in iter_entries(config):
         if isinstance(item, PriorkitError):
             log.info("%s", item)  # reported once, by the caller, from report.failures
@@ -107,14 +160,32 @@ def extract(
             "split": sorted({s for s in frames.split.tolist() if s is not None}),
             "inputs": inputs,
         }
-        for shard_index, positions in shard_tasks(frames, config.output.frames_per_shard):
-            if shard_done(manifest, out_dir, frames.log_id, shard_index, config.output.format):
-                report.skipped.append(shard_stem(frames.log_id, shard_index))
-            else:
-                tasks.append((frames.log_id, shard_index, positions))
-                frames_by_log[frames.log_id] = frames
-                entries[frames.log_id] = str(entry)
+        run_logs.append(frames.log_id)
+        shards = shard_tasks(frames, config.output.frames_per_shard)
+        report.adopted += adopt_shards(manifest, out_dir, config_hash, frames.log_id, [i for i, _ in shards], formats)
+        pending = False
+        for shard_index, positions in shards:
+            stem = shard_stem(frames.log_id, shard_index)
+            status = shard_status(manifest, out_dir, frames.log_id, shard_index, formats)
+            if status == "done":
+                report.skipped.append(stem)
+                continue
+            if status == "damaged":
+                log.warning("shard %s no longer matches the sha256 in the manifest (damaged since it was written); "
+                            "extracting it again", stem)
+                report.repaired.append(stem)
+            elif status == "incomplete":
+                report.redone_incomplete.append(stem)
+            tasks.append((frames.log_id, shard_index, positions))
+            pending = True
+        if pending:
+            frames_by_log[frames.log_id] = frames
+            entries[frames.log_id] = str(entry)
         state.total = sum(len(p) for _, _, p in tasks)
+    if report.adopted:
+        log.warning("adopted %d finished shard file(s) that an interrupted run left out of the manifest", len(report.adopted))
+        manifest.save(out_dir)
+    _check_fetched(config, [frames_by_log[k] for k in frames_by_log], allow_missing, report)
     if executor == "ray" and tasks:
         from priorkit.executors import run_on_ray
 
@@ -133,7 +204,62 @@ def extract(
             set_local_writer(None)
     manifest.failures = report.failures
     manifest.save(out_dir)
+    report.presence = _presence_over(manifest, set(run_logs))
     return report
+
+
+def _check_fetched(config: RunConfig, logs: list[LogFrames], allow_missing: bool, report: ExtractReport) -> None:
+    """Compare the cache with what the logs' pending shards need; refuse or record what is missing.
+
+    Raises:
+        MissingFetchError: something is missing and ``allow_missing`` is false.
+    """
+    from priorkit.fetch import plan_tiles
+    from priorkit.sources.osm_log import log_bbox_lonlat
+    from priorkit.sources.overpass import merged_path
+    from priorkit.sources.tiles import parse_tile_source
+
+    missing: dict[str, int] = {}
+    sat = config.satellite
+    http_tiles = sat is not None and parse_tile_source(sat.tiles, sat.tile_size_px, config.path.parent if config.path else None).kind == "http"
+    for frames in logs:
+        if config.sd is not None and config.sd.overpass is not None:
+            path = merged_path(config.sd.overpass, log_bbox_lonlat(frames, config.window), config.cache.dir, config.sd.overpass_tile_deg)
+            if not path.exists():
+                missing["Overpass area(s) not fetched"] = missing.get("Overpass area(s) not fetched", 0) + 1
+        if http_tiles:
+            tile_plan = plan_tiles(sat, config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad, config.cache.dir)
+            if tile_plan.missing:
+                missing["tile(s) not cached"] = missing.get("tile(s) not cached", 0) + tile_plan.missing
+    if not missing:
+        return
+    report.missing_fetch = missing
+    what = " and ".join(f"{n:,} {k}" for k, n in missing.items())
+    where = f"priorkit fetch {config.path}" if config.path is not None else "priorkit fetch CONFIG"
+    if not allow_missing:
+        raise MissingFetchError(
+            f"the cache {config.cache.dir} lacks {what} that this extract needs; run `{where}` first, or pass "
+            "--allow-missing to extract without them (those frames are marked incomplete and redone by a rerun "
+            "after the fetch)"
+        )
+    log.warning("extracting without %s (--allow-missing): those frames' priors are absent and their shards "
+                "are marked incomplete; run `%s`, then extract again to complete them", what, where)
+
+
+def _presence_over(manifest: Manifest, log_ids: set[str]) -> dict[str, dict[str, int]]:
+    """Presence counts over the manifest's shards of the given logs (one format per shard)."""
+    out: dict[str, dict[str, int]] = {}
+    seen: set[tuple[str, int]] = set()
+    for entry in sorted(manifest.shards.values(), key=lambda e: (e.format != "parquet", e.name)):
+        key = (entry.log_id, entry.shard_index)
+        if entry.log_id not in log_ids or key in seen or entry.presence is None:
+            continue
+        seen.add(key)
+        for prior, counts in entry.presence.items():
+            target = out.setdefault(prior, {})
+            for reason, n in counts.items():
+                target[reason] = target.get(reason, 0) + n
+    return out
 
 
 @dataclass

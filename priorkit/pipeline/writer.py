@@ -20,10 +20,11 @@ from priorkit.config import RunConfig
 from priorkit.errors import PriorkitError, ShardError
 from priorkit.pipeline.extractor import LogExtractor
 from priorkit.pipeline.frames import read_log_frames
+from priorkit.pipeline.outdir import presence_of
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import ShardEntry, shard_stem
 from priorkit.shards.parquet import write_parquet_shard
-from priorkit.shards.schema import arrow_schema, records_to_table
+from priorkit.shards.schema import PRESENCE_FIELDS, arrow_schema, records_to_table
 from priorkit.sources.logs import LogFrames
 
 __all__ = ["ShardResult", "ShardWriter", "write_shard", "local_task", "set_local_writer", "result_to_json", "result_from_row"]
@@ -51,6 +52,7 @@ def write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, positi
         schema = arrow_schema(config.window.points_per_polyline, metadata)
         table = records_to_table(records, schema)
         stem = shard_stem(frames.log_id, shard_index)
+        presence = presence_of([r.presence() for r in records], [r.reasons() for r in records], PRESENCE_FIELDS)
         entries = []
         for fmt in config.output.format:
             path = out_dir / f"{stem}.{fmt}"
@@ -71,6 +73,7 @@ def write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, positi
                     bytes=path.stat().st_size,
                     first_frame_index=records[0].frame_index,
                     last_frame_index=records[-1].frame_index,
+                    presence=presence,
                 )
             )
         return ShardResult(frames.log_id, shard_index, tuple(entries), frames=len(records))

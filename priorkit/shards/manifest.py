@@ -17,9 +17,23 @@ from typing import Any
 from priorkit.errors import ShardError
 from priorkit.shards.files import atomic_write_bytes
 
-__all__ = ["MANIFEST_NAME", "ShardEntry", "Manifest", "shard_index_of", "shard_stem", "load_manifest"]
+__all__ = [
+    "MANIFEST_NAME",
+    "LEGACY_MANIFEST_NAME",
+    "ShardEntry",
+    "Manifest",
+    "shard_index_of",
+    "shard_stem",
+    "load_manifest",
+    "manifest_path",
+    "incomplete_reasons",
+]
 
-MANIFEST_NAME = "manifest.json"
+#: The manifest's name: a leading underscore, so Parquet readers (pyarrow, pandas, DuckDB, Spark) that
+#: open the folder as a dataset skip it.
+MANIFEST_NAME = "_manifest.json"
+#: Its name in priorkit 0.1 (still read; replaced by :data:`MANIFEST_NAME` on the next save).
+LEGACY_MANIFEST_NAME = "manifest.json"
 MANIFEST_VERSION = 1
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -47,6 +61,8 @@ class ShardEntry:
     bytes: int
     first_frame_index: int
     last_frame_index: int
+    #: ``{prior: {"present" or an absent reason: frames}}`` over the shard's frames (None: not recorded).
+    presence: dict[str, dict[str, int]] | None = None
 
 
 @dataclass
@@ -88,8 +104,9 @@ class Manifest:
         }
 
     def save(self, out_dir: Path) -> None:
-        """Write ``manifest.json`` atomically."""
+        """Write ``_manifest.json`` atomically (and drop a 0.1 ``manifest.json`` it replaces)."""
         atomic_write_bytes(out_dir / MANIFEST_NAME, (json.dumps(self.to_json(), indent=1) + "\n").encode())
+        (out_dir / LEGACY_MANIFEST_NAME).unlink(missing_ok=True)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "Manifest":
@@ -107,18 +124,36 @@ class Manifest:
         )
 
 
+def incomplete_reasons(entry: ShardEntry, reasons: frozenset[str] | set[str]) -> dict[str, int]:
+    """``{"prior: reason": frames}`` of the entry's frames absent for one of ``reasons`` (fetch-related)."""
+    out: dict[str, int] = {}
+    for prior, counts in (entry.presence or {}).items():
+        for reason, n in counts.items():
+            if reason in reasons and n:
+                out[f"{prior}: {reason}"] = n
+    return out
+
+
+def manifest_path(out_dir: Path) -> Path:
+    """The manifest file of an output folder: ``_manifest.json``, or a 0.1 ``manifest.json`` if only it exists."""
+    out_dir = Path(out_dir)
+    new = out_dir / MANIFEST_NAME
+    old = out_dir / LEGACY_MANIFEST_NAME
+    return old if not new.exists() and old.exists() else new
+
+
 def load_manifest(path: Path) -> Manifest:
-    """Read a manifest (``path`` is the file or its folder).
+    """Read a manifest (``path`` is the file or its folder; ``_manifest.json``, or 0.1's ``manifest.json``).
 
     Raises:
         ShardError: missing or unreadable manifest.
     """
     path = Path(path)
     if path.is_dir():
-        path = path / MANIFEST_NAME
-    elif path.exists() and path.name != MANIFEST_NAME:
+        path = manifest_path(path)
+    elif path.exists() and path.name not in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
         raise ShardError(f"{path} is a file, not an output folder; pass the --out folder of `priorkit extract`")
-    elif not path.exists() and path.name != MANIFEST_NAME:
+    elif not path.exists() and path.name not in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
         raise ShardError(f"{path} does not exist; pass the --out folder of `priorkit extract`")
     if not path.exists():
         raise ShardError(

@@ -22,7 +22,8 @@ import pyarrow.compute as pc
 
 from priorkit.errors import PriorkitError, SchemaError
 from priorkit.shards.files import sha256_of_file
-from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, load_manifest
+from priorkit.storage import LOCK_NAME
+from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, Manifest, ShardEntry, load_manifest, manifest_path
 from priorkit.shards.schema import arrow_schema, check_version, read_metadata
 
 __all__ = ["Problem", "ValidationReport", "validate_dir", "PROBLEM_KINDS"]
@@ -168,7 +169,7 @@ def _check_shard(report: ValidationReport, out_dir: Path, entry: ShardEntry, dee
 def _check_foreign(report: ValidationReport, out_dir: Path, manifest: Manifest) -> None:
     listed = set(manifest.shards)
     for child in sorted(out_dir.iterdir()):
-        if child.name == MANIFEST_NAME or child.name in listed:
+        if child.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME, LOCK_NAME) or child.name in listed:
             continue
         if _TEMPORARY.match(child.name):
             report.add(child, "leftover", "an unfinished temporary file of a killed run; delete it "
@@ -195,12 +196,12 @@ def validate_dir(out_dir: str | Path, *, deep: bool = True) -> ValidationReport:
     try:
         manifest = load_manifest(out_dir)
     except PriorkitError as exc:
-        report.add(out_dir / MANIFEST_NAME, "manifest", str(exc))
+        report.add(manifest_path(out_dir), "manifest", str(exc))
         return report
     try:
-        check_version(manifest.schema_version, str(out_dir / MANIFEST_NAME))
+        check_version(manifest.schema_version, str(manifest_path(out_dir)))
     except SchemaError as exc:
-        report.add(out_dir / MANIFEST_NAME, "schema", str(exc))
+        report.add(manifest_path(out_dir), "schema", str(exc))
     for failure in manifest.failures:
         report.add(
             failure.get("what", "?"), "failure", f"extraction failed: {failure.get('error', '?')}; fix the cause "

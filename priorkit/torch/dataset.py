@@ -39,7 +39,7 @@ from priorkit.errors import PriorkitError, SchemaError, ShardError
 from priorkit.geometry.polylines import resample_pieces
 from priorkit.priors.base import PRIOR_NAMES
 from priorkit.shards.files import sha256_of_file
-from priorkit.shards.manifest import MANIFEST_NAME, ShardEntry, load_manifest
+from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, ShardEntry, load_manifest
 
 __all__ = ["PriorDataset", "PriorIterableDataset", "collate_priors", "SourceDropout", "ENCODERS"]
 
@@ -211,7 +211,7 @@ class PriorDataset(Dataset):
         cache_row_groups: int = 8,
     ) -> None:
         path = Path(root_or_manifest)
-        root = path.parent if path.is_file() or path.name == MANIFEST_NAME else path
+        root = path.parent if path.is_file() or path.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) else path
         priors = tuple(priors)
         unknown = [p for p in priors if p not in PRIOR_NAMES]
         if unknown:

@@ -111,6 +111,7 @@ def test_plan_and_extract_follow_the_configured_threshold(tmp_path):
     config = load_config(_demo_config_with(tmp_path, damaged, max_fraction=0.001))
     (entry,) = priorkit.plan(config)
     assert "max_missing_node_fraction = 0.001" in entry["error"]
-    report = priorkit.extract(config, tmp_path / "out")
-    assert not report.ok
-    assert any("pittsburgh-1pc.osm.pbf looks broken" in f["error"] for f in report.failures)
+    # extract reads the run's extract once, up front, with the configured threshold: no shard is written.
+    with pytest.raises(OsmError, match="pittsburgh-1pc.osm.pbf looks broken"):
+        priorkit.extract(config, tmp_path / "out")
+    assert not list((tmp_path / "out").glob("*.parquet"))
