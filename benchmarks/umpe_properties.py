@@ -6,7 +6,7 @@ per-sample independence in train mode.
 
 Prints, on random inputs (seeded; 40 HD and 60 SD polylines per frame, P = 11, both rasters):
 
-- ``parameter_counts()`` per branch against the paper's +3.2 / +11.5 / +14.5 M over MapTRv2 (Tab. 1);
+- ``parameter_counts()`` per branch against the paper's +3.2 / +11.5 / +14.5 M over MapTRv2 (the nuScenes mapping table);
 - do-no-harm: ``||X_UMPE - LN(X)|| / ||LN(X)||`` of a freshly initialised model with alpha at the
   schedule's top (0.6), for each of the 16 presence subsets (one frame per subset, one batch);
 - independence: in train mode (dropout 0, the polyline transformer's only randomness), the largest

@@ -1,29 +1,39 @@
-"""Train UMPE on priorkit shards without cameras, then evaluate every prior subset.
+"""Train UMPE on priorkit shards without cameras, with the paper's curriculum, and score every prior subset
+in the paper's metric (vectorised mAP).
 
-Learned BEV queries stand in for a sensor BEV; UMPE fuses the frame's priors into them; a small head
-predicts the ground-truth map raster (divider, ped_crossing, boundary) rendered from ``gt_points`` /
-``gt_class`` / ``gt_mask``. SourceDropout drops sources during training so one model serves every subset.
+Learned BEV queries stand in for a sensor BEV; UMPE fuses the frame's priors into them; two heads read the
+result: a small MapTR-style vector decoder (:mod:`priorkit.model.map_head`: instance x point queries,
+Hungarian matching, point-order-invariant loss) that outputs map elements, and a dense auxiliary head
+predicting the divider / ped_crossing / boundary raster (MapTRv2's auxiliary BEV segmentation).
 
-    priorkit extract examples/pittsburgh/lanes.toml --out out/lanes --workers 0   # frames along the lanes,
-    python examples/train_umpe.py out/lanes --hd-perturb-m 0 --out runs/umpe      # area split, HD perturbed
+    priorkit extract examples/pittsburgh/lanes.toml --out out/lanes --workers 0   # frames along the lanes
+    python examples/train_umpe.py out/lanes --threads 1 --out runs/umpe            # train, then score
     python examples/train_umpe.py out/lanes --eval-only runs/umpe/umpe.safetensors
+    priorkit eval runs/umpe/predictions.parquet out/lanes --split val --by-subset  # the same table
 
-It logs loss and per-class IoU, saves and loads checkpoints (the state_dict in safetensors, plus a JSON
-sidecar with the configuration; never a pickled object), and prints a table shaped like the paper's
-"effect of combining four map priors": one row per subset of {HD, SD, satellite, SD raster}, one column
-per class IoU and their mean, all from the one trained model.
+Curriculum (the paper's "Implementation Details"): two parameter groups, the prior branches (UMPE) at
+``--lr-prior`` and the host (BEV queries, map decoder, dense head) at the lower ``--lr-host``; stage 1
+(``--stage1-fraction`` of the steps) ramps alpha linearly 0 -> ``--stage1-alpha`` (0.2); stage 2 multiplies
+both learning rates by ``--stage2-lr-scale`` and ramps alpha on to ``--stage2-alpha`` (0.6); the fusion's W
+and the vector path's W_V start at zero (do-no-harm). SourceDropout (``priorkit.torch``, p = 0.3) drops one
+present source per encoder and frame, in the data path.
 
-HD perturbation: unperturbed, the HD prior *is* the ground-truth boundary and the boundary score says
-nothing. Extract the shards with the HD perturbation on; on top of that, ``--hd-perturb-m`` (default 1.0 m,
-with 0.02 rad) perturbs each frame's HD polylines rigidly on the fly, in training and evaluation alike
-(pass 0 to disable when the shards are already perturbed).
+HD perturbation: unperturbed, the HD prior *is* the ground-truth boundary. The shards' definition is the
+only one (``[hd.perturb]``, :class:`priorkit.config.HdPerturbation`, drawn by
+``priorkit.priors.hd_vector.perturbation_rng(seed, log_id, frame_index)``): with ``--hd-perturb auto``
+(default) the example perturbs on the fly, with that definition and the ``--hd-sigma-*`` settings, only
+when the shards' metadata says their HD prior is not perturbed already; ``on`` / ``off`` force it.
 
-Split: when samples carry a ``split`` key ("train" / "val"), it is used; otherwise the dataset is split in
-two contiguous blocks (first 80 % train, last 20 % val: a rough area split along the drive, since
-neighbouring frames of one log are near duplicates).
+Split: the shards' ``split`` ("train" / "val") when they have both; otherwise two contiguous blocks (first
+80 % train, last 20 % val).
 
-Importable: :func:`train` (data from ``shard_dir`` or from an iterable of batches), :func:`evaluate_subsets`,
-:func:`render_gt_raster`, :func:`fixed_batch_from_shards`, :func:`synthetic_batch`.
+Outputs in ``--out``: ``umpe.safetensors`` (+ ``.json`` sidecar with the settings; never a pickle),
+``predictions.parquet`` in the ``priorkit eval`` format (one row per val frame and subset), and the
+powerset table printed in AP (%, mean over 0.5 / 1.0 / 1.5 m), one row per subset of {HD, SD, Sat, SDr},
+all from the one model (subsets toggled at test time only).
+
+Importable: :func:`train`, :func:`predict_subsets`, :func:`evaluate_subsets`, :func:`render_gt_raster`,
+:func:`fixed_batch_from_shards`, :func:`synthetic_batch`, :func:`perturb_hd`, :func:`param_groups`.
 """
 
 from __future__ import annotations
@@ -31,10 +41,9 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import math
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import cv2
@@ -43,24 +52,77 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from priorkit.model import MAP_CLASSES, PRIOR_ORDER, BevGrid, UMPE, UMPEConfig
+from priorkit.config import HdPerturbation
+from priorkit.model import MAP_CLASSES, PRIOR_ORDER, BevGrid, UMPE, UMPEConfig, alpha_schedule
 from priorkit.model.config import PRIORKIT_CANVAS
+from priorkit.model.map_head import MapElementHead, MapElementOutput, map_element_loss
+from priorkit.priors.hd_vector import perturbation_rng
 
 Batch = dict[str, object]
 
 #: Short names of the priors for the table.
 PRIOR_LABELS: tuple[str, ...] = ("HD", "SD", "Sat", "SDr")
+CHECKPOINT_FORMAT = "priorkit-umpe-example/2"
+
+
+# ------------------------------------------------------------------------------------------ settings
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of the example (every one is a command-line flag; saved beside each checkpoint)."""
+
+    channels: int = 64
+    bev_downsample: int = 2
+    steps: int = 800
+    batch_size: int = 4
+    lr_prior: float = 1e-3
+    lr_host: float = 5e-4
+    stage1_fraction: float = 0.5
+    stage2_lr_scale: float = 0.2
+    stage1_alpha: float = 0.2
+    stage2_alpha: float = 0.6
+    warmup_steps: int = 20
+    weight_decay: float = 1e-4
+    grad_clip: float = 5.0
+    seed: int = 0
+    source_dropout_p: float = 0.3
+    hd_perturb: str = "auto"
+    hd_sigma_m: float = 1.0
+    hd_sigma_rad: float = 0.02
+    hd_dropout: float = 0.1
+    hd_seed: int = 0
+    line_width_m: float = 0.9
+    seg_weight: float = 1.0
+    num_queries: int = 30
+    num_points: int = 20
+    decoder_layers: int = 2
+    log_every: int = 20
+    max_polylines: int = 128
+    raster_output_stride: int = 16
+    encoder_layers: int = 2
+
+    def __post_init__(self) -> None:
+        if self.hd_perturb not in ("auto", "on", "off"):
+            raise ValueError(f"hd_perturb must be auto, on or off, got {self.hd_perturb!r}")
+        if not 0 < self.stage1_fraction <= 1:
+            raise ValueError(f"stage1_fraction must be in (0, 1], got {self.stage1_fraction}")
+
+    def hd_perturbation(self) -> HdPerturbation:
+        """The shards' perturbation definition with this example's settings."""
+        return HdPerturbation(sigma_x_m=self.hd_sigma_m, sigma_y_m=self.hd_sigma_m,
+                              sigma_theta_rad=self.hd_sigma_rad, dropout=self.hd_dropout, seed=self.hd_seed)
 
 
 # ------------------------------------------------------------------------------------------------ data
-def make_dataset(shard_dir: str | Path, max_polylines: int = 128):  # -> priorkit.torch.PriorDataset
-    """A PriorDataset over the shards in ``shard_dir`` with all four priors and decoded images."""
+def make_dataset(shard_dir: str | Path, max_polylines: int = 128, gt_points: int = 20):  # -> PriorDataset
+    """A PriorDataset over the shards in ``shard_dir`` with all four priors, decoded images, and the ground
+    truth resampled to ``gt_points`` points."""
     try:
         from priorkit.torch import PriorDataset
     except ImportError as exc:  # the dataset module is part of priorkit's torch extra
         raise SystemExit(f"priorkit.torch.PriorDataset is not available ({exc}); "
                          "install priorkit with the torch extra") from exc
-    return PriorDataset(shard_dir, priors=PRIOR_ORDER, max_polylines=max_polylines, decode_images=True)
+    return PriorDataset(shard_dir, priors=PRIOR_ORDER, max_polylines=max_polylines, decode_images=True,
+                        gt_points=gt_points)
 
 
 def split_indices(dataset: Sequence[Mapping[str, object]], val_fraction: float = 0.2) -> tuple[list[int], list[int]]:
@@ -89,11 +151,11 @@ def make_loader(dataset, indices: Sequence[int], batch_size: int, shuffle: bool,
 
 
 def fixed_batch_from_shards(shard_dir: str | Path, batch_size: int = 2, seed: int = 0,
-                            max_polylines: int = 64) -> Batch:
+                            max_polylines: int = 64, gt_points: int = 20) -> Batch:
     """One fixed, seeded batch of real frames from the shards (used by the overfit test)."""
     from priorkit.torch import collate_priors
 
-    dataset = make_dataset(shard_dir, max_polylines=max_polylines)
+    dataset = make_dataset(shard_dir, max_polylines=max_polylines, gt_points=gt_points)
     if len(dataset) == 0:
         raise ValueError(f"no frames in {shard_dir}")
     rng = np.random.default_rng(seed)
@@ -142,6 +204,7 @@ def synthetic_batch(batch_size: int = 2, seed: int = 0, n_polylines: int = 8, po
     batch["sd_raster"] = (gt.roll(shifts=5, dims=-1) * 255).to(torch.uint8)
     batch["log_id"] = ["synthetic"] * b
     batch["frame_index"] = torch.arange(b)
+    batch["timestamp_ns"] = torch.arange(b, dtype=torch.int64) * 100_000_000
     return batch
 
 
@@ -154,6 +217,69 @@ def cycle(batches: Iterable[Batch]) -> Iterator[Batch]:
             yield batch
         if empty:
             raise ValueError("no training batches")
+
+
+# ----------------------------------------------------------------------------------- HD perturbation
+def shards_hd_perturbation(shard_dir: str | Path) -> dict[str, object] | None:
+    """The HD perturbation the shards were extracted with (their metadata's ``sources.hd.perturbation``),
+    None when their HD prior is not perturbed."""
+    import pyarrow.parquet as pq
+
+    from priorkit.eval.io import parquet_shards
+
+    _, paths = parquet_shards(shard_dir)
+    raw = pq.read_schema(paths[0]).metadata or {}
+    meta = json.loads(raw.get(b"priorkit", b"{}"))
+    hd = (meta.get("sources") or {}).get("hd") or {}
+    return hd.get("perturbation")
+
+
+def resolve_hd_perturbation(cfg: TrainConfig, shard_dir: str | Path | None) -> HdPerturbation | None:
+    """What the example applies on the fly: ``on`` -> the settings; ``off`` -> None; ``auto`` -> the settings
+    unless the shards' HD prior is perturbed already (or there are no shards to ask)."""
+    if cfg.hd_perturb == "off":
+        return None
+    if cfg.hd_perturb == "auto" and (shard_dir is None or shards_hd_perturbation(shard_dir) is not None):
+        return None
+    return cfg.hd_perturbation()
+
+
+def hd_offset(perturb: HdPerturbation, log_id: str, frame_index: int) -> tuple[np.random.Generator, np.ndarray]:
+    """The shards' draw for one frame: (its generator, offset (dx m, dy m, dtheta rad)).
+
+    The same generator and the same first three standard normals, scaled by the sigmas, as
+    ``priorkit.priors.hd_vector.HdPrior.extract``; the generator then draws the polyline dropout.
+    """
+    rng = perturbation_rng(perturb.seed, log_id, frame_index)
+    draw = rng.standard_normal(3)
+    return rng, draw * np.array([perturb.sigma_x_m, perturb.sigma_y_m, perturb.sigma_theta_rad])
+
+
+def perturb_hd(batch: Batch, perturb: HdPerturbation | None) -> Batch:
+    """A copy of ``batch`` whose HD polylines are perturbed as the shards would be (:func:`hd_offset`): per
+    frame ``p' = R(dtheta) p + (dx, dy)`` in the ego frame, then each real polyline dropped with probability
+    ``perturb.dropout``. Unlike the shards, the motion is applied after clipping (the window's edge moves
+    with the prior) and the dropout draws one number per polyline of the unperturbed clip."""
+    if perturb is None or not isinstance(batch.get("hd_points"), Tensor):
+        return batch
+    pts: Tensor = batch["hd_points"]  # type: ignore[assignment]
+    mask: Tensor = batch["hd_mask"]  # type: ignore[assignment]
+    b, n = mask.shape
+    logs = list(batch["log_id"])  # type: ignore[arg-type]
+    frames = [int(f) for f in batch["frame_index"]]  # type: ignore[union-attr]
+    offsets = np.zeros((b, 3))
+    keep = np.ones((b, n), bool)
+    real = mask.cpu().numpy()
+    for i in range(b):
+        rng, offsets[i] = hd_offset(perturb, logs[i], frames[i])
+        if perturb.dropout > 0 and real[i].any():
+            draws = rng.random(int(real[i].sum()))
+            keep[i, np.nonzero(real[i])[0]] = draws >= perturb.dropout
+    off = torch.as_tensor(offsets, dtype=pts.dtype)
+    c, s = torch.cos(off[:, 2]), torch.sin(off[:, 2])
+    r = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+    moved = torch.einsum("bij,bnpj->bnpi", r, pts) + off[:, None, None, :2]
+    return dict(batch, hd_points=moved, hd_mask=mask & torch.from_numpy(keep))
 
 
 # ----------------------------------------------------------------------------------------- targets
@@ -194,20 +320,6 @@ def _metric_to_cells(grid: BevGrid, pts: np.ndarray) -> tuple[np.ndarray, np.nda
             along_col / grid.resolution_m + 0.5 * grid.width - 0.5)
 
 
-def perturb_hd(batch: Batch, max_shift_m: float, max_rot_rad: float, generator: torch.Generator) -> Batch:
-    """A copy of ``batch`` whose HD polylines are moved by a random rigid motion per frame."""
-    if (max_shift_m <= 0 and max_rot_rad <= 0) or not isinstance(batch.get("hd_points"), Tensor):
-        return batch
-    pts = batch["hd_points"]
-    b = pts.shape[0]  # type: ignore[union-attr]
-    shift = (torch.rand(b, 2, generator=generator) * 2 - 1) * max_shift_m
-    rot = (torch.rand(b, generator=generator) * 2 - 1) * max_rot_rad
-    c, s = torch.cos(rot), torch.sin(rot)
-    r = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
-    moved = torch.einsum("bij,bnpj->bnpi", r, pts) + shift[:, None, None, :]  # type: ignore[arg-type]
-    return dict(batch, hd_points=moved)
-
-
 def downsample_rasters(batch: Batch, factor: int) -> Batch:
     """A copy of ``batch`` with its rasters shrunk by ``factor`` (area average for the satellite, nearest
     for the SD raster so its palette stays exact): the example's coarser BEV grid, at a quarter of the
@@ -232,46 +344,37 @@ def mask_priors(batch: Batch, subset: Sequence[bool]) -> Batch:
 
 # --------------------------------------------------------------------------------------------- model
 @dataclass(frozen=True)
-class TrainConfig:
-    """Settings of the example (saved beside each checkpoint)."""
+class MapperOutput:
+    """Dense logits [B, 3, H, W], the vector head's output, UMPE's auxiliary loss (scalar)."""
 
-    channels: int = 64
-    bev_downsample: int = 2
-    steps: int = 200
-    batch_size: int = 4
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    seed: int = 0
-    source_dropout_p: float = 0.3
-    hd_perturb_m: float = 1.0
-    hd_perturb_rad: float = 0.02
-    line_width_m: float = 0.9
-    stage1_fraction: float = 0.5
-    log_every: int = 10
-    max_polylines: int = 128
-    raster_output_stride: int = 16
-    encoder_layers: int = 2
+    seg_logits: Tensor
+    elements: MapElementOutput
+    aux_loss: Tensor
 
 
 class PriorOnlyMapper(nn.Module):
-    """Learned BEV queries (no cameras) -> UMPE -> a small head predicting the 3-class map raster."""
+    """Learned BEV queries (no cameras) -> UMPE -> a MapTR-style vector head and a dense auxiliary head."""
 
-    def __init__(self, config: UMPEConfig) -> None:
+    def __init__(self, config: UMPEConfig, train_cfg: TrainConfig | None = None) -> None:
         super().__init__()
+        t = train_cfg or TrainConfig(channels=config.channels)
         g, c = config.grid, config.channels
         self.config = config
         self.queries = nn.Parameter(torch.randn(1, c, g.height, g.width) * 0.02)
         self.umpe = UMPE(config)
-        self.head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.GELU(), nn.Conv2d(c, len(MAP_CLASSES), 1))
+        self.seg_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.GELU(), nn.Conv2d(c, len(MAP_CLASSES), 1))
+        heads = 4 if c % 4 == 0 else 1
+        self.map_head = MapElementHead(c, g, num_queries=t.num_queries, num_points=t.num_points,
+                                       num_classes=len(MAP_CLASSES), layers=t.decoder_layers, heads=heads)
 
-    def forward(self, batch: Mapping[str, object]) -> tuple[Tensor, Tensor]:
-        """batch -> (logits [B, 3, H, W], UMPE's auxiliary loss)."""
+    def forward(self, batch: Mapping[str, object]) -> MapperOutput:
+        """batch -> :class:`MapperOutput`."""
         g, c = self.config.grid, self.config.channels
         b = batch["present"].shape[0]  # type: ignore[union-attr]
         x = self.queries.expand(b, -1, -1, -1).flatten(2).transpose(1, 2)
         out = self.umpe(x, batch)  # type: ignore[arg-type]
         feats = out.x.transpose(1, 2).reshape(b, c, g.height, g.width)
-        return self.head(feats), out.aux_loss
+        return MapperOutput(seg_logits=self.seg_head(feats), elements=self.map_head(out.x), aux_loss=out.aux_loss)
 
 
 def umpe_config_for(train_cfg: TrainConfig) -> UMPEConfig:
@@ -286,7 +389,27 @@ def umpe_config_for(train_cfg: TrainConfig) -> UMPEConfig:
                       dropout=0.0, raster_output_stride=train_cfg.raster_output_stride)
 
 
-def map_loss(logits: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+def param_groups(model: PriorOnlyMapper, cfg: TrainConfig) -> list[dict[str, object]]:
+    """The paper's two parameter groups: ``prior`` (UMPE: vector and raster branches) at ``lr_prior``, and
+    ``host`` (the BEV queries standing in for the BEV encoder, the map decoder and the dense head) at the
+    lower ``lr_host``. Each group keeps its base rate in ``base_lr`` for the stage schedule."""
+    prior = list(model.umpe.parameters())
+    ids = {id(p) for p in prior}
+    host = [p for p in model.parameters() if id(p) not in ids]
+    return [
+        {"name": "prior", "params": prior, "lr": cfg.lr_prior, "base_lr": cfg.lr_prior},
+        {"name": "host", "params": host, "lr": cfg.lr_host, "base_lr": cfg.lr_host},
+    ]
+
+
+def stage_lr_scale(step: int, stage1_steps: int, cfg: TrainConfig) -> float:
+    """Learning-rate multiplier at ``step``: linear warm-up over ``warmup_steps``, 1 in stage 1,
+    ``stage2_lr_scale`` in stage 2."""
+    warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps > 0 else 1.0
+    return warm * (1.0 if step < stage1_steps else cfg.stage2_lr_scale)
+
+
+def seg_loss(logits: Tensor, target: Tensor, valid: Tensor) -> Tensor:
     """BCE + soft Dice over the three classes, on frames with ground truth (``valid`` [B] bool)."""
     if not bool(valid.any()):
         return logits.sum() * 0.0
@@ -300,7 +423,7 @@ def map_loss(logits: Tensor, target: Tensor, valid: Tensor) -> Tensor:
 
 @dataclass
 class IoUMeter:
-    """Accumulates per-class intersection and union over frames with ground truth."""
+    """Accumulates per-class intersection and union of the dense head over frames with ground truth."""
 
     inter: np.ndarray = field(default_factory=lambda: np.zeros(len(MAP_CLASSES)))
     union: np.ndarray = field(default_factory=lambda: np.zeros(len(MAP_CLASSES)))
@@ -327,7 +450,7 @@ def save_checkpoint(path: str | Path, model: PriorOnlyMapper, train_cfg: TrainCo
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     save_file(state, str(path))
-    meta = {"train": asdict(train_cfg), "step": step, "format": "priorkit-umpe-example/1"}
+    meta = {"train": asdict(train_cfg), "step": step, "format": CHECKPOINT_FORMAT}
     path.with_suffix(path.suffix + ".json").write_text(json.dumps(meta, indent=2))
     return path
 
@@ -338,8 +461,10 @@ def load_checkpoint(path: str | Path) -> tuple[PriorOnlyMapper, TrainConfig, int
 
     path = Path(path)
     meta = json.loads(path.with_suffix(path.suffix + ".json").read_text())
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise SystemExit(f"{path}: checkpoint format {meta.get('format')!r}, this example reads {CHECKPOINT_FORMAT}")
     train_cfg = TrainConfig(**meta["train"])
-    model = PriorOnlyMapper(umpe_config_for(train_cfg))
+    model = PriorOnlyMapper(umpe_config_for(train_cfg), train_cfg)
     model.load_state_dict(load_file(str(path)))
     return model, train_cfg, int(meta["step"])
 
@@ -354,6 +479,7 @@ class TrainResult:
     train_iou: dict[str, float]
     checkpoint: Path | None
     seconds: float
+    hd_perturbation: HdPerturbation | None
 
 
 def default_source_dropout(p: float, seed: int) -> Callable[[Batch], Batch] | None:
@@ -363,6 +489,18 @@ def default_source_dropout(p: float, seed: int) -> Callable[[Batch], Batch] | No
     from priorkit.torch import SourceDropout
 
     return SourceDropout(p=p, seed=seed)
+
+
+def training_loss(model: PriorOnlyMapper, batch: Batch, cfg: TrainConfig) -> tuple[Tensor, MapperOutput, Tensor]:
+    """(loss, model output, dense target) for one prepared batch: vector head (Hungarian) + seg_weight x
+    dense head + UMPE's SE(2) regularisers."""
+    target = render_gt_raster(batch, model.config.grid, cfg.line_width_m)
+    valid = batch["gt_present"].bool()  # type: ignore[union-attr]
+    out = model(batch)
+    vec = map_element_loss(model.map_head, out.elements, batch["gt_points"], batch["gt_class"],  # type: ignore[arg-type]
+                           batch["gt_mask"], valid)  # type: ignore[arg-type]
+    loss = vec + cfg.seg_weight * seg_loss(out.seg_logits, target, valid) + out.aux_loss
+    return loss, out, target
 
 
 def train(
@@ -376,11 +514,12 @@ def train(
     out_dir: str | Path | None = None,
     log: Callable[[str], None] = print,
 ) -> TrainResult:
-    """Train the example model.
+    """Train the example model with the paper's two-stage curriculum.
 
     Args:
-        shard_dir: priorkit shards (a directory or manifest); ignored when ``batches`` is given.
-        steps: optimisation steps.
+        shard_dir: priorkit shards (a directory or manifest); ignored for data when ``batches`` is given
+            (still asked whether its HD prior is perturbed, when not None).
+        steps: optimisation steps (stage 1: ``stage1_fraction`` of them).
         C: BEV channels.
         batches: an iterable of collated batches to use instead of the shards (cycled), e.g. one fixed batch.
         train_cfg: the remaining settings (its ``channels`` and ``steps`` are replaced by ``C`` and ``steps``).
@@ -391,41 +530,48 @@ def train(
     """
     cfg = replace(train_cfg or TrainConfig(), channels=C, steps=steps)
     torch.manual_seed(cfg.seed)
+    perturb = resolve_hd_perturbation(cfg, shard_dir)
     if batches is None:
         if shard_dir is None:
             raise ValueError("give shard_dir or batches")
-        dataset = make_dataset(shard_dir, cfg.max_polylines)
+        dataset = make_dataset(shard_dir, cfg.max_polylines, cfg.num_points)
         train_idx, _ = split_indices(dataset)
         batches = make_loader(dataset, train_idx, cfg.batch_size, shuffle=True, seed=cfg.seed)
     dropout = default_source_dropout(cfg.source_dropout_p, cfg.seed) if source_dropout == "default" else source_dropout
-    model = PriorOnlyMapper(umpe_config_for(cfg))
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
-    stage1 = max(1, int(steps * cfg.stage1_fraction))
+    model = PriorOnlyMapper(umpe_config_for(cfg), cfg)
+    opt = torch.optim.AdamW(param_groups(model, cfg), weight_decay=cfg.weight_decay)
+    stage1 = max(1, int(round(steps * cfg.stage1_fraction)))
+    stage2 = max(0, steps - stage1)
     losses: list[float] = []
     frames_with_gt = 0
     meter = IoUMeter()
     start = time.perf_counter()
     model.train()
+    log(f"HD perturbation on the fly: {perturb if perturb else 'none'}; stage 1: {stage1} steps, "
+        f"stage 2: {stage2} steps")
     for step, batch in zip(range(steps), cycle(batches)):
-        alpha = model.umpe.set_alpha_for_step(step, stage1, steps - stage1)
-        batch = perturb_hd(batch, cfg.hd_perturb_m, cfg.hd_perturb_rad, gen)
+        alpha = alpha_schedule(step, stage1, stage2, cfg.stage1_alpha, cfg.stage2_alpha)
+        model.umpe.set_alpha(alpha)
+        scale = stage_lr_scale(step, stage1, cfg)
+        for group in opt.param_groups:
+            group["lr"] = group["base_lr"] * scale
+        batch = perturb_hd(batch, perturb)
         if dropout is not None:
             batch = dropout(batch)  # type: ignore[operator]
         batch = downsample_rasters(batch, cfg.bev_downsample)
-        target = render_gt_raster(batch, model.config.grid, cfg.line_width_m)
         valid = batch["gt_present"].bool()  # type: ignore[union-attr]
         frames_with_gt += int(valid.sum())
-        logits, aux = model(batch)
-        loss = map_loss(logits, target, valid) + aux
+        loss, out, target = training_loss(model, batch, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
         losses.append(float(loss.detach()))
-        meter.update(logits.detach(), target, valid)
+        meter.update(out.seg_logits.detach(), target, valid)
         if cfg.log_every and (step % cfg.log_every == 0 or step == steps - 1):
             ious = meter.iou()
-            log(f"step {step:5d}  loss {losses[-1]:.4f}  alpha {alpha:.2f}  "
+            log(f"step {step:5d}  loss {losses[-1]:.4f}  alpha {alpha:.2f}  lr x{scale:.2f}  dense IoU "
                 + "  ".join(f"{k} {v:.3f}" for k, v in ious.items()))
             meter = IoUMeter()
     if frames_with_gt == 0:
@@ -434,7 +580,7 @@ def train(
     train_iou = meter.iou()
     ckpt = save_checkpoint(Path(out_dir) / "umpe.safetensors", model, cfg, steps) if out_dir else None
     return TrainResult(model=model, losses=losses, train_iou=train_iou, checkpoint=ckpt,
-                       seconds=time.perf_counter() - start)
+                       seconds=time.perf_counter() - start, hd_perturbation=perturb)
 
 
 # -------------------------------------------------------------------------------------------- eval
@@ -445,71 +591,130 @@ def all_subsets() -> list[tuple[bool, bool, bool, bool]]:
 
 
 @torch.no_grad()
-def evaluate_subsets(
+def predict_subsets(
     model: PriorOnlyMapper,
     batches: Iterable[Batch],
     train_cfg: TrainConfig,
     subsets: Sequence[Sequence[bool]] | None = None,
-) -> list[tuple[tuple[bool, ...], dict[str, float]]]:
-    """Per-class IoU of the one trained model with each subset of priors present (no retraining)."""
+    hd_perturbation: HdPerturbation | None = None,
+) -> tuple[list[dict[str, object]], dict[tuple[bool, ...], IoUMeter], dict[str, int]]:
+    """Run the one trained model with each subset of priors present (no retraining).
+
+    Returns (rows, meters, prior_frames): the prediction rows in the ``priorkit eval`` format (one per frame
+    and subset: ``log_id``, ``timestamp_ns``, ``pred_points`` (m), ``pred_class``, ``pred_score``,
+    ``subset``), the dense head's IoU per subset, and the frames in which each prior is present in the
+    data (before any subset is applied). A subset whose effective presence equals one already run for the batch (a prior absent
+    in every frame) reuses that output: eval mode is deterministic, so this is exact.
+    """
+    from priorkit.eval import subset_key
+
     model.eval()
-    subsets = [tuple(s) for s in (subsets or all_subsets())]
+    subsets = [tuple(bool(v) for v in s) for s in (subsets or all_subsets())]
     meters = {s: IoUMeter() for s in subsets}
-    for i, batch in enumerate(batches):
-        batch = perturb_hd(batch, train_cfg.hd_perturb_m, train_cfg.hd_perturb_rad,
-                           torch.Generator().manual_seed(10_000 + i))
+    rows: list[dict[str, object]] = []
+    present_frames = np.zeros(len(PRIOR_ORDER), np.int64)
+    for batch in batches:
+        present_frames += batch["present"].numpy().sum(0)  # type: ignore[union-attr]
+        batch = perturb_hd(batch, hd_perturbation)
         batch = downsample_rasters(batch, train_cfg.bev_downsample)
         target = render_gt_raster(batch, model.config.grid, train_cfg.line_width_m)
         valid = batch["gt_present"].bool()  # type: ignore[union-attr]
+        done: dict[bytes, MapperOutput] = {}
+        logs = list(batch["log_id"])  # type: ignore[arg-type]
+        stamps = [int(t) for t in batch["timestamp_ns"]]  # type: ignore[union-attr]
         for s in subsets:
-            logits, _ = model(mask_priors(batch, s))
-            meters[s].update(logits, target, valid)
-    return [(s, meters[s].iou()) for s in subsets]
+            masked = mask_priors(batch, s)
+            key = masked["present"].numpy().tobytes()  # type: ignore[union-attr]
+            if key not in done:
+                done[key] = model(masked)
+            out = done[key]
+            meters[s].update(out.seg_logits, target, valid)
+            for i, (pts, cls, score) in enumerate(model.map_head.decode(out.elements)):
+                rows.append({"log_id": logs[i], "timestamp_ns": stamps[i], "pred_points": list(pts),
+                             "pred_class": cls.tolist(), "pred_score": score.tolist(), "subset": subset_key(s)})
+    return rows, meters, {name: int(n) for name, n in zip(PRIOR_ORDER, present_frames)}
 
 
-def format_subset_table(rows: Sequence[tuple[tuple[bool, ...], dict[str, float]]]) -> str:
-    """A text table shaped like the paper's "effect of combining four map priors"."""
-    head = " | ".join(f"{p:^3}" for p in PRIOR_LABELS) + " | " + " | ".join(f"{c:>12}" for c in MAP_CLASSES)
-    lines = [head + " |         mIoU", "-" * (len(head) + 15)]
-    for subset, ious in rows:
-        marks = " | ".join(f"{'x' if on else ' ':^3}" for on in subset)
-        vals = [ious[c] for c in MAP_CLASSES]
-        miou = float(np.nanmean(vals)) if not all(math.isnan(v) for v in vals) else float("nan")
-        lines.append(marks + " | " + " | ".join(f"{100 * v:12.1f}" for v in vals) + f" | {100 * miou:12.1f}")
-    return "\n".join(lines)
+def evaluate_subsets(
+    model: PriorOnlyMapper,
+    batches: Iterable[Batch],
+    train_cfg: TrainConfig,
+    shard_dir: str | Path,
+    out_path: str | Path,
+    subsets: Sequence[Sequence[bool]] | None = None,
+    hd_perturbation: HdPerturbation | None = None,
+) -> dict[str, object]:
+    """Predict every subset, write ``out_path`` (the ``priorkit eval`` format) and score it against the
+    shards' ground truth of the predicted frames; returns :func:`priorkit.eval.evaluate_files`'s dict, with
+    the dense head's IoU per subset under ``"dense_iou"``."""
+    from priorkit.eval import evaluate_files, subset_key, write_predictions
+
+    rows, meters, prior_frames = predict_subsets(model, batches, train_cfg, subsets, hd_perturbation)
+    path = write_predictions(out_path, rows)
+    frames = {(str(r["log_id"]), int(r["timestamp_ns"])) for r in rows}  # type: ignore[arg-type]
+    result = evaluate_files(path, shard_dir, by_subset=True, frames=frames)
+    result["dense_iou"] = {subset_key(s): m.iou() for s, m in meters.items()}
+    result["prior_frames"] = prior_frames
+    return result
 
 
 # --------------------------------------------------------------------------------------------- CLI
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("shards", help="directory (or manifest) of priorkit shards")
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--channels", type=int, default=64)
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--bev-downsample", type=int, default=2, help="coarsen the 200 x 100 BEV by this")
-    parser.add_argument("--hd-perturb-m", type=float, default=1.0)
-    parser.add_argument("--source-dropout", type=float, default=0.3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="runs/umpe", help="checkpoint directory")
-    parser.add_argument("--eval-only", metavar="CKPT", help="skip training, evaluate this checkpoint")
-    args = parser.parse_args(argv)
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
 
+
+def build_parser() -> argparse.ArgumentParser:
+    """Every :class:`TrainConfig` field as a flag (``--lr-prior``, ``--stage2-alpha``, ...)."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("shards", help="directory (or manifest) of priorkit shards")
+    parser.add_argument("--out", default="runs/umpe", help="checkpoint and predictions directory")
+    parser.add_argument("--eval-only", metavar="CKPT", help="skip training, evaluate this checkpoint")
+    parser.add_argument("--max-val-frames", type=int, default=0,
+                        help="score at most this many val frames, evenly spaced (0: all)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    defaults = TrainConfig()
+    for f in fields(TrainConfig):
+        value = getattr(defaults, f.name)
+        kind = type(value)
+        choices = ("auto", "on", "off") if f.name == "hd_perturb" else None
+        parser.add_argument(_flag(f.name), type=kind, default=value, choices=choices, dest=f.name)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out_dir = Path(args.out)
     if args.eval_only:
         model, cfg, step = load_checkpoint(args.eval_only)
         print(f"loaded {args.eval_only} (step {step})")
+        perturb = resolve_hd_perturbation(cfg, args.shards)
     else:
-        cfg = TrainConfig(batch_size=args.batch_size, lr=args.lr, bev_downsample=args.bev_downsample,
-                          hd_perturb_m=args.hd_perturb_m, source_dropout_p=args.source_dropout, seed=args.seed)
-        result = train(args.shards, args.steps, args.channels, train_cfg=cfg, out_dir=args.out)
-        print(f"trained {args.steps} steps in {result.seconds:.0f} s; checkpoint {result.checkpoint}")
+        cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
+        result = train(args.shards, cfg.steps, cfg.channels, train_cfg=cfg, out_dir=out_dir)
+        print(f"trained {cfg.steps} steps in {result.seconds:.0f} s; checkpoint {result.checkpoint}")
         model, cfg, _ = load_checkpoint(result.checkpoint)  # type: ignore[arg-type]  # round trip
-    dataset = make_dataset(args.shards, cfg.max_polylines)
+        perturb = result.hd_perturbation
+    dataset = make_dataset(args.shards, cfg.max_polylines, cfg.num_points)
     _, val_idx = split_indices(dataset)
+    if args.max_val_frames and len(val_idx) > args.max_val_frames:
+        picks = np.linspace(0, len(val_idx) - 1, args.max_val_frames).round().astype(int)
+        val_idx = [val_idx[i] for i in sorted(set(picks.tolist()))]
     loader = make_loader(dataset, val_idx, cfg.batch_size, shuffle=False, seed=cfg.seed)
-    rows = evaluate_subsets(model, loader, cfg)
-    print(f"\nEffect of combining four map priors (IoU %, {len(val_idx)} val frames, one model):")
-    print(format_subset_table(rows))
+    start = time.perf_counter()
+    res = evaluate_subsets(model, loader, cfg, args.shards, out_dir / "predictions.parquet", hd_perturbation=perturb)
+    from priorkit.eval import format_subset_table
+
+    print(f"\nEffect of combining four map priors (AP %, mean over 0.5 / 1.0 / 1.5 m; {len(val_idx)} val frames, "
+          f"one model, {time.perf_counter() - start:.0f} s to predict and score):")
+    print(format_subset_table(res))
+    counts = res["prior_frames"]  # type: ignore[index]
+    for label, name in zip(PRIOR_LABELS, PRIOR_ORDER):
+        if counts[name] == 0:  # type: ignore[index]
+            print(f"note: {label} is absent in every val frame: the rows with {label} equal those without")
+    print(f"predictions: {out_dir / 'predictions.parquet'} (`priorkit eval` format)")
     return 0
 
 

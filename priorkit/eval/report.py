@@ -16,7 +16,8 @@ pools every (frame, subset) row, as if each subset's frames were further frames.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,7 @@ def evaluate_files(
     by_subset: bool = False,
     split: str | None = None,
     planning: bool = False,
+    frames: Collection[tuple[str, int]] | None = None,
 ) -> dict[str, Any]:
     """Score ``predictions`` (Parquet, see :mod:`priorkit.eval.io`) against the shards of ``shard_dir``.
 
@@ -75,6 +77,8 @@ def evaluate_files(
         by_subset: also score each presence subset on its own (needs the ``subset`` column).
         split: score only the frames of this split ("train", "val", ...); None: every frame.
         planning: planning L2 against ``ego_future`` (fails: the shards do not carry it yet).
+        frames: score only these (log_id, timestamp_ns) frames of the shards (API only: a training script's
+            own validation frames where the shards have no split column).
 
     Raises:
         EvalError: see :func:`~priorkit.eval.io.read_predictions` and
@@ -85,6 +89,14 @@ def evaluate_files(
         check_planning(shard_dir)
     preds = read_predictions(predictions)
     gt = read_ground_truth(shard_dir, split)
+    if frames is not None:
+        wanted = set(frames)
+        outside = wanted - gt.all_keys
+        if outside:
+            log, ts = sorted(outside)[0]
+            raise EvalError(f"{gt.root}: {len(outside)} of the frames to score are not in the shards, e.g. log "
+                            f"{log} timestamp_ns {ts}")
+        gt = replace(gt, frames={k: v for k, v in gt.frames.items() if k in wanted})
     keys = preds.frame_keys()
     unknown = sorted(keys - gt.all_keys)
     if unknown:

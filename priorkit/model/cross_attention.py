@@ -8,7 +8,7 @@ few):
     K^src = T^src W_K^src,   V^src = T^src W_V^src.
 
 W_Q is shared (one set of queries, computed once); W_K and W_V are one pair *per source*: the paper's
-Tab. 2 adds 0.1 M parameters going from single to dual attention, which is one more C x C pair of K / V
+vector-encoder ablation table adds 0.1 M parameters going from single to dual attention, which is one more C x C pair of K / V
 projections (2 x 65,792 at C = 256) and nothing else (docs/model.md, "Departures"). As in Eq. 2 there is
 no output projection: the heads' outputs are concatenated into Y^src [B, L, C].
 

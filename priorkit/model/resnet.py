@@ -19,7 +19,6 @@ ImageNet ``resnet18`` state_dict loads into it name for name. Both have 2 parame
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 

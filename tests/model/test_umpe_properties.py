@@ -333,7 +333,7 @@ def test_parameter_counts_match_the_paper_within_5_percent() -> None:
         measured = counts[group] / 1e6
         assert abs(measured - PAPER_PARAMS_M[group]) <= 0.05 * PAPER_PARAMS_M[group], (group, measured)
     assert counts["total"] == counts["vector"] + counts["raster"]
-    # Tab. 2: dual attention costs 0.1 M over single attention = one more K / V pair (C x C + C each).
+    # The paper's vector-encoder ablation: dual attention costs 0.1 M over single attention = one more K / V pair (C x C + C each).
     attn = sum(p.numel() for p in model.cross_attention.parameters())
     assert attn == 5 * (256 * 256 + 256)
     for norm in ("group", "frozen_bn"):
