@@ -28,11 +28,13 @@ from priorkit.eval.map_ap import (
     THRESHOLDS_M,
     Elements,
     MapResult,
+    Tally,
     average_precision,
     chamfer_matrix,
     evaluate_map,
     frame_tp_fp,
     resample_by_arc_length,
+    tally_frames,
 )
 from priorkit.eval.planning import HORIZONS_S, planning_l2
 from priorkit.eval.report import check_planning, evaluate_files, format_result, format_subset_table
@@ -46,6 +48,7 @@ __all__ = [
     "NUM_SAMPLE_POINTS",
     "Predictions",
     "THRESHOLDS_M",
+    "Tally",
     "average_precision",
     "chamfer_matrix",
     "check_planning",
@@ -61,5 +64,6 @@ __all__ = [
     "read_predictions",
     "resample_by_arc_length",
     "subset_key",
+    "tally_frames",
     "write_predictions",
 ]

@@ -137,8 +137,11 @@ def chamfer_matrix(pred: np.ndarray, gt: np.ndarray, max_distance_m: float | Non
     chunk = max(1, 2_000_000 // (pred.shape[1] * gt.shape[1]))
     for a in range(0, rows.shape[0], chunk):
         r, c = rows[a:a + chunk], cols[a:a + chunk]
-        d = np.linalg.norm(pred[r][:, :, None, :] - gt[c][:, None, :, :], axis=-1)  # [k, S, S']
-        out[r, c] = 0.5 * (d.min(2).mean(1) + d.min(1).mean(1))
+        p, g = pred[r], gt[c]
+        dx = p[:, :, None, 0] - g[:, None, :, 0]
+        dy = p[:, :, None, 1] - g[:, None, :, 1]
+        d2 = dx * dx + dy * dy  # [k, S, S']; sqrt after the min (monotone, so exact)
+        out[r, c] = 0.5 * (np.sqrt(d2.min(2)).mean(1) + np.sqrt(d2.min(1)).mean(1))
     return out
 
 
@@ -216,6 +219,97 @@ def threshold_key(tau: float) -> str:
     return f"{tau:.1f}" if round(tau, 1) == tau else repr(float(tau))
 
 
+@dataclass
+class Tally:
+    """Per class, the matched predictions of some frames (scores, TP and FP per threshold) and the number of
+    ground-truth elements: what AP is computed from. Tallies of disjoint sets of frames :meth:`merge`."""
+
+    scores: list[list[np.ndarray]]
+    tps: list[list[np.ndarray]]
+    fps: list[list[np.ndarray]]
+    num_gt: np.ndarray
+    num_pred: np.ndarray
+    frames: int
+    class_names: tuple[str, ...]
+    thresholds_m: tuple[float, ...]
+
+    def merge(self, other: "Tally") -> "Tally":
+        """The tally of both sets of frames (self's first)."""
+        if (self.class_names, self.thresholds_m) != (other.class_names, other.thresholds_m):
+            raise ValueError("tallies of different classes or thresholds")
+        return Tally([a + b for a, b in zip(self.scores, other.scores)], [a + b for a, b in zip(self.tps, other.tps)],
+                     [a + b for a, b in zip(self.fps, other.fps)], self.num_gt + other.num_gt,
+                     self.num_pred + other.num_pred, self.frames + other.frames, self.class_names, self.thresholds_m)
+
+    def result(self) -> MapResult:
+        """AP per class and threshold, and mAP."""
+        nt = len(self.thresholds_m)
+        ap: dict[str, dict[str, float] | None] = {}
+        means = []
+        eps = np.finfo(np.float32).eps
+        for c, name in enumerate(self.class_names):
+            if self.num_gt[c] == 0:
+                ap[name] = None
+                continue
+            if self.scores[c]:
+                order = np.argsort(-np.concatenate(self.scores[c]), kind="stable")
+                tp = np.cumsum(np.concatenate(self.tps[c], axis=1)[:, order], axis=1)
+                fp = np.cumsum(np.concatenate(self.fps[c], axis=1)[:, order], axis=1)
+            else:
+                tp = fp = np.zeros((nt, 0))
+            recall = tp / max(float(self.num_gt[c]), eps)
+            precision = tp / np.maximum(tp + fp, eps)
+            values = {threshold_key(tau): average_precision(recall[k], precision[k])
+                      for k, tau in enumerate(self.thresholds_m)}
+            ap[name] = values
+            means.append(float(np.mean(list(values.values()))))
+        return MapResult(
+            ap=ap,
+            mAP=float(np.mean(means)) if means else None,
+            num_gt={name: int(self.num_gt[c]) for c, name in enumerate(self.class_names)},
+            num_pred={name: int(self.num_pred[c]) for c, name in enumerate(self.class_names)},
+            frames=self.frames,
+            thresholds_m=self.thresholds_m,
+        )
+
+
+def tally_frames(
+    frames: Iterable[tuple[Elements, Elements]],
+    class_names: Sequence[str] = ELEMENT_CLASS_NAMES,
+    thresholds_m: Sequence[float] = THRESHOLDS_M,
+    num_sample_points: int = NUM_SAMPLE_POINTS,
+) -> Tally:
+    """Match each frame's predictions to its ground truth (see the module doc); :func:`evaluate_map` without
+    the final AP."""
+    thresholds_m = tuple(float(t) for t in thresholds_m)
+    nc = len(class_names)
+    tally = Tally([[] for _ in range(nc)], [[] for _ in range(nc)], [[] for _ in range(nc)],
+                  np.zeros(nc, np.int64), np.zeros(nc, np.int64), 0, tuple(class_names), thresholds_m)
+    reach = max(thresholds_m)
+    for pred, gt in frames:
+        tally.frames += 1
+        if pred.scores is None:
+            raise ValueError("predictions need scores")
+        for side in (pred, gt):
+            if len(side) and (side.classes.min() < 0 or side.classes.max() >= nc):
+                raise ValueError(f"classes must be in 0..{nc - 1}")
+        p_pts = resample_by_arc_length(pred.coords, pred.offsets, num_sample_points)
+        g_pts = resample_by_arc_length(gt.coords, gt.offsets, num_sample_points)
+        for c in range(nc):
+            pi = np.nonzero(pred.classes == c)[0]
+            gi = np.nonzero(gt.classes == c)[0]
+            tally.num_gt[c] += gi.shape[0]
+            tally.num_pred[c] += pi.shape[0]
+            if pi.shape[0] == 0:
+                continue
+            dist = chamfer_matrix(p_pts[pi], g_pts[gi], max_distance_m=reach)
+            tp, fp = frame_tp_fp(dist, pred.scores[pi], thresholds_m)
+            tally.scores[c].append(pred.scores[pi])
+            tally.tps[c].append(tp)
+            tally.fps[c].append(fp)
+    return tally
+
+
 def evaluate_map(
     frames: Iterable[tuple[Elements, Elements]],
     class_names: Sequence[str] = ELEMENT_CLASS_NAMES,
@@ -230,60 +324,4 @@ def evaluate_map(
         thresholds_m: Chamfer-distance thresholds (m).
         num_sample_points: points both sides are resampled to.
     """
-    thresholds_m = tuple(float(t) for t in thresholds_m)
-    nc, nt = len(class_names), len(thresholds_m)
-    scores: list[list[np.ndarray]] = [[] for _ in range(nc)]
-    tps: list[list[np.ndarray]] = [[] for _ in range(nc)]
-    fps: list[list[np.ndarray]] = [[] for _ in range(nc)]
-    num_gt = np.zeros(nc, np.int64)
-    num_pred = np.zeros(nc, np.int64)
-    n_frames = 0
-    reach = max(thresholds_m)
-    for pred, gt in frames:
-        n_frames += 1
-        if pred.scores is None:
-            raise ValueError("predictions need scores")
-        for side in (pred, gt):
-            if len(side) and (side.classes.min() < 0 or side.classes.max() >= nc):
-                raise ValueError(f"classes must be in 0..{nc - 1}")
-        p_pts = resample_by_arc_length(pred.coords, pred.offsets, num_sample_points)
-        g_pts = resample_by_arc_length(gt.coords, gt.offsets, num_sample_points)
-        for c in range(nc):
-            pi = np.nonzero(pred.classes == c)[0]
-            gi = np.nonzero(gt.classes == c)[0]
-            num_gt[c] += gi.shape[0]
-            num_pred[c] += pi.shape[0]
-            if pi.shape[0] == 0:
-                continue
-            dist = chamfer_matrix(p_pts[pi], g_pts[gi], max_distance_m=reach)
-            tp, fp = frame_tp_fp(dist, pred.scores[pi], thresholds_m)
-            scores[c].append(pred.scores[pi])
-            tps[c].append(tp)
-            fps[c].append(fp)
-    ap: dict[str, dict[str, float] | None] = {}
-    means = []
-    for c, name in enumerate(class_names):
-        if num_gt[c] == 0:
-            ap[name] = None
-            continue
-        if scores[c]:
-            s = np.concatenate(scores[c])
-            order = np.argsort(-s, kind="stable")
-            tp = np.cumsum(np.concatenate(tps[c], axis=1)[:, order], axis=1)
-            fp = np.cumsum(np.concatenate(fps[c], axis=1)[:, order], axis=1)
-        else:
-            tp = fp = np.zeros((nt, 0))
-        eps = np.finfo(np.float32).eps
-        recall = tp / max(float(num_gt[c]), eps)
-        precision = tp / np.maximum(tp + fp, eps)
-        values = {threshold_key(tau): average_precision(recall[k], precision[k]) for k, tau in enumerate(thresholds_m)}
-        ap[name] = values
-        means.append(float(np.mean(list(values.values()))))
-    return MapResult(
-        ap=ap,
-        mAP=float(np.mean(means)) if means else None,
-        num_gt={name: int(num_gt[c]) for c, name in enumerate(class_names)},
-        num_pred={name: int(num_pred[c]) for c, name in enumerate(class_names)},
-        frames=n_frames,
-        thresholds_m=thresholds_m,
-    )
+    return tally_frames(frames, class_names, thresholds_m, num_sample_points).result()

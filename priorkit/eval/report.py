@@ -30,7 +30,7 @@ from priorkit.eval.io import (
     shard_columns,
     subset_presence,
 )
-from priorkit.eval.map_ap import Elements, evaluate_map
+from priorkit.eval.map_ap import Elements, tally_frames
 from priorkit.schemas import ELEMENT_CLASS_NAMES
 
 #: Column of the shards that ``--planning`` scores against (issue 13 adds it).
@@ -112,7 +112,12 @@ def evaluate_files(
     if not gt.frames:
         raise EvalError(f"{gt.root}: no frame to score (none has its ground truth present"
                         + (f" in split {split!r}" if split else "") + ")")
-    result: dict[str, Any] = evaluate_map(_pairs(preds, gt, preds.subsets)).to_json()
+    tallies = {sub: tally_frames(_pairs(preds, gt, [sub])) for sub in preds.subsets}
+    pooled = None
+    for tally in tallies.values():  # the pooled score merges the subsets' tallies: each frame matched once
+        pooled = tally if pooled is None else pooled.merge(tally)
+    assert pooled is not None
+    result: dict[str, Any] = pooled.result().to_json()
     result.update(
         frames_with_prediction=len(keys & set(gt.frames)),
         frames_without_gt=gt.without_gt,
@@ -122,7 +127,7 @@ def evaluate_files(
         shards=gt.root,
     )
     if by_subset:
-        result["by_subset"] = {sub: evaluate_map(_pairs(preds, gt, [sub])).to_json() for sub in preds.subsets}
+        result["by_subset"] = {sub: tally.result().to_json() for sub, tally in tallies.items()}
     return result
 
 

@@ -216,3 +216,12 @@ def test_matches_an_independent_implementation(seed: int) -> None:
     values = [np.mean(list(v.values())) for v in ref.values() if v is not None]
     assert got.mAP == pytest.approx(float(np.mean(values)), abs=1e-9)
     assert 0.05 < got.mAP < 0.95  # a scene where the metric has something to say
+
+
+def test_tallies_of_disjoint_frames_merge_into_the_tally_of_all() -> None:
+    from priorkit.eval import tally_frames
+
+    scene = [frame(f["pred"], f["gt"]) for f in _random_scene(np.random.default_rng(5), 8)]
+    merged = tally_frames(scene[:3]).merge(tally_frames(scene[3:])).result()
+    whole = evaluate_map(scene)
+    assert merged.ap == whole.ap and merged.mAP == whole.mAP and merged.frames == whole.frames == 8
