@@ -34,7 +34,7 @@ import numpy as np
 from priorkit.config import EgoWindow, SatelliteConfig
 from priorkit.errors import AuthError, FetchError
 from priorkit.geometry.projection import LogCRS
-from priorkit.geometry.tiles import MAX_LAT_DEG, choose_zoom, lonlat_to_global_px, tile_range, tiles_in_range
+from priorkit.geometry.tiles import MAX_LAT_DEG, choose_zooms, lonlat_to_global_px
 from priorkit.priors.satellite import frame_corners_lonlat
 from priorkit.sources import overpass as _overpass
 from priorkit.sources.tiles import (
@@ -129,6 +129,15 @@ class TilePlan:
         }
 
 
+def _tile_key(z: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(z, x, y) packed into one int64 that sorts as the tuple does (x, y < 2^26)."""
+    return (np.int64(z) << 52) | (np.asarray(x, np.int64) << 26) | np.asarray(y, np.int64)
+
+
+def _tile_of_key(key: int) -> Tile:
+    return (key >> 52, (key >> 26) & ((1 << 26) - 1), key & ((1 << 26) - 1))
+
+
 def plan_tiles(
     cfg: SatelliteConfig,
     window: EgoWindow,
@@ -150,30 +159,41 @@ def plan_tiles(
     ts = spec.tile_size_px
     x = np.atleast_1d(np.asarray(x_m, dtype=np.float64))
     n_frames = int(x.shape[0])
-    index: dict[Tile, int] = {}
-    per_frame: list[list[Tile]] = []
+    frame = np.zeros(0, np.int64)
+    keys = np.zeros(0, np.int64)
     outside = 0
     if n_frames:
         lon, lat = frame_corners_lonlat(window, crs, x, y_m, yaw_rad)
         lat_mean = lat.mean(axis=1)
-        for f in range(n_frames):
-            if not abs(lat_mean[f]) < MAX_LAT_DEG - 0.01:
-                outside += 1
-                per_frame.append([])
-                continue
-            z = choose_zoom(float(lat_mean[f]), window.resolution_m, ts)
-            gx, gy = lonlat_to_global_px(lon[f], lat[f], z, ts)
-            tiles = tiles_in_range(z, *tile_range(gx, gy, z, ts, margin_px=1.0))
-            for t in tiles:
-                index.setdefault(t, -1)
-            per_frame.append(tiles)
-    ordered = tuple(sorted(index))
-    pos = {t: i for i, t in enumerate(ordered)}
-    offsets = [0]
-    flat: list[int] = []
-    for tiles in per_frame:
-        flat.extend(pos[t] for t in tiles)
-        offsets.append(len(flat))
+        valid = np.abs(lat_mean) < MAX_LAT_DEG - 0.01
+        outside = int(n_frames - valid.sum())
+        zoom = np.full(n_frames, -1, dtype=np.int64)
+        zoom[valid] = choose_zooms(lat_mean[valid], window.resolution_m, ts)
+        parts_frame, parts_rank, parts_key = [], [], []
+        for z in np.unique(zoom[valid]).tolist():
+            sel = np.flatnonzero(zoom == z)
+            gx, gy = lonlat_to_global_px(lon[sel], lat[sel], z, ts)
+            # tile_range with a 1 px margin, for every frame of this zoom at once.
+            x0 = np.floor((gx.min(axis=1) - 1.0) / ts).astype(np.int64)
+            x1 = np.floor((gx.max(axis=1) + 1.0) / ts).astype(np.int64)
+            y0 = np.maximum(0, np.floor((gy.min(axis=1) - 1.0) / ts).astype(np.int64))
+            y1 = np.minimum((1 << z) - 1, np.floor((gy.max(axis=1) + 1.0) / ts).astype(np.int64))
+            nx, ny = x1 - x0 + 1, y1 - y0 + 1
+            width = int(nx.max())
+            # tiles_in_range's order: rows, then columns.
+            for dy in range(int(ny.max())):
+                for dx in range(width):
+                    ok = (dy < ny) & (dx < nx)
+                    parts_frame.append(sel[ok])
+                    parts_rank.append(np.full(int(ok.sum()), dy * width + dx, np.int64))
+                    parts_key.append(_tile_key(z, (x0[ok] + dx) % (1 << z), y0[ok] + dy))
+        if parts_frame:
+            frame, rank, keys = (np.concatenate(a) for a in (parts_frame, parts_rank, parts_key))
+            order = np.lexsort((rank, frame))
+            frame, keys = frame[order], keys[order]
+    unique_keys, flat = np.unique(keys, return_inverse=True)
+    ordered = tuple(_tile_of_key(int(k)) for k in unique_keys.tolist())
+    offsets = np.searchsorted(frame, np.arange(n_frames + 1)).tolist()
     reader = open_tile_reader(spec, Path(cache_dir))
     cached = not_found = 0
     missing: list[Tile] = []
@@ -196,7 +216,7 @@ def plan_tiles(
         missing_tiles=tuple(missing),
         requests=requests,
         frame_tile_offsets=tuple(offsets),
-        frame_tile_index=tuple(flat),
+        frame_tile_index=tuple(np.asarray(flat).reshape(-1).tolist()),
         frames_outside=outside,
     )
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import shapely
 
 from priorkit.errors import ConfigError
 
@@ -67,27 +68,17 @@ class AreaSplit:
 
 
 def _train_near_val(x: np.ndarray, y: np.ndarray, val: np.ndarray, train: np.ndarray, radius: float) -> np.ndarray:
-    """[F] bool: train points closer than ``radius`` to a val point (grid hash, cells of ``radius``)."""
+    """[F] bool: train points closer than ``radius`` to a val point (one bulk nearest-neighbour query)."""
     out = np.zeros(x.shape[0], dtype=bool)
     if radius <= 0 or not val.any() or not train.any():
         return out
-    cx = np.floor(x / radius).astype(np.int64)
-    cy = np.floor(y / radius).astype(np.int64)
-    cells: dict[tuple[int, int], list[int]] = {}
-    for i in np.flatnonzero(val).tolist():
-        cells.setdefault((int(cx[i]), int(cy[i])), []).append(i)
-    train_idx = np.flatnonzero(train)
-    tcells: dict[tuple[int, int], list[int]] = {}
-    for i in train_idx.tolist():
-        tcells.setdefault((int(cx[i]), int(cy[i])), []).append(i)
-    for (a, b), members in tcells.items():
-        cand = [j for da in (-1, 0, 1) for db in (-1, 0, 1) for j in cells.get((a + da, b + db), [])]
-        if not cand:
-            continue
-        m = np.asarray(members)
-        c = np.asarray(cand)
-        d2 = (x[m, None] - x[None, c]) ** 2 + (y[m, None] - y[None, c]) ** 2
-        out[m[(d2 < radius * radius).any(axis=1)]] = True
+    val_idx, train_idx = np.flatnonzero(val), np.flatnonzero(train)
+    tree = shapely.STRtree(shapely.points(x[val_idx], y[val_idx]))
+    pairs = tree.query_nearest(shapely.points(x[train_idx], y[train_idx]), max_distance=radius, all_matches=False)
+    if pairs.shape[1]:
+        t, v = train_idx[pairs[0]], val_idx[pairs[1]]
+        close = (x[t] - x[v]) ** 2 + (y[t] - y[v]) ** 2 < radius * radius  # strictly closer, as documented
+        out[t[close]] = True
     return out
 
 

@@ -29,6 +29,8 @@ __all__ = [
     "MAX_ZOOM",
     "ground_resolution_m",
     "choose_zoom",
+    "choose_zooms",
+    "unwrap_lon",
     "lonlat_to_global_px",
     "global_px_to_lonlat",
     "tile_range",
@@ -75,6 +77,37 @@ def choose_zoom(lat_deg: float, resolution_m: float, tile_size_px: int = 256, ma
     while zoom0 / 2.0**z > resolution_m:
         z += 1
     return min(z, max_zoom)
+
+
+def unwrap_lon(lon_deg: np.ndarray) -> np.ndarray:
+    """Longitudes [..., K] of one window's corners made continuous across the antimeridian.
+
+    A corner more than 180° from the row's first corner is moved by 360°, so the corners' global pixel
+    columns span the window, not the whole world (a tile column is then wrapped modulo 2^zoom). Rows
+    that do not cross are returned unchanged, bit for bit.
+    """
+    lon = np.asarray(lon_deg, dtype=np.float64)
+    d = lon - lon[..., :1]
+    if not (np.abs(d) > 180.0).any():
+        return lon
+    return np.where(d > 180.0, lon - 360.0, np.where(d < -180.0, lon + 360.0, lon))
+
+
+def choose_zooms(lat_deg: np.ndarray, resolution_m: float, tile_size_px: int = 256, max_zoom: int = MAX_ZOOM) -> np.ndarray:
+    """:func:`choose_zoom` of every latitude [F] at once (the same rule and boundary checks), [F] int64."""
+    _check_tile_size(tile_size_px)
+    lat = np.asarray(lat_deg, dtype=np.float64).reshape(-1)
+    if not (np.isfinite(lat).all() and (np.abs(lat) <= MAX_LAT_DEG).all()):
+        raise ValueError(f"a latitude is outside Web Mercator's ±{MAX_LAT_DEG:.4f}°")
+    if not resolution_m > 0:
+        raise ValueError(f"resolution_m must be positive, got {resolution_m!r}")
+    zoom0 = EQUATOR_RES_256_M * np.cos(np.radians(lat)) * (256.0 / tile_size_px)
+    z = np.maximum(0, np.ceil(np.log2(zoom0 / resolution_m))).astype(np.int64)
+    while (down := (z > 0) & (zoom0 / 2.0 ** (z - 1) <= resolution_m)).any():
+        z -= down
+    while (up := zoom0 / 2.0**z > resolution_m).any():
+        z += up
+    return np.minimum(z, max_zoom)
 
 
 def lonlat_to_global_px(

@@ -31,7 +31,7 @@ import numpy as np
 
 from priorkit.config import EgoWindow, SatelliteConfig
 from priorkit.geometry.projection import LogCRS
-from priorkit.geometry.tiles import MAX_LAT_DEG, canvas_corners_uv, choose_zoom, tiles_in_range
+from priorkit.geometry.tiles import MAX_LAT_DEG, canvas_corners_uv, choose_zoom, tiles_in_range, unwrap_lon
 from priorkit.priors.base import Absent, EncodedImage, LogContext, Pose, Prior
 from priorkit.sources.tiles import (
     MISSING,
@@ -64,7 +64,8 @@ def frame_corners_lonlat(
     """WGS84 (lon, lat) of every frame's window corners, each [F, 4] (order of ``corners_ego()``).
 
     ``x_m``, ``y_m``, ``yaw_rad``: [F] ego poses in the log CRS. Corner k of frame f is
-    ``(x, y) + R(yaw) · corners_ego()[k]`` in the log CRS, then ``crs.to_lonlat``.
+    ``(x, y) + R(yaw) · corners_ego()[k]`` in the log CRS, then ``crs.to_lonlat``; a window across the
+    antimeridian keeps continuous longitudes (:func:`~priorkit.geometry.tiles.unwrap_lon`).
     """
     x = np.atleast_1d(np.asarray(x_m, dtype=np.float64))
     y = np.atleast_1d(np.asarray(y_m, dtype=np.float64))
@@ -74,7 +75,7 @@ def frame_corners_lonlat(
     cx = x[:, None] + c * p[None, :, 0] - s * p[None, :, 1]
     cy = y[:, None] + s * p[None, :, 0] + c * p[None, :, 1]
     lon, lat = crs.to_lonlat(cx, cy)
-    return np.asarray(lon).reshape(cx.shape), np.asarray(lat).reshape(cx.shape)
+    return unwrap_lon(np.asarray(lon).reshape(cx.shape)), np.asarray(lat).reshape(cx.shape)
 
 
 def frame_zoom(window: EgoWindow, tile_size_px: int, corner_lat_deg: np.ndarray) -> int:
@@ -210,7 +211,7 @@ class SatelliteRenderer:
         c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
         px, py = self._px, self._py
         lon, lat = self.crs.to_lonlat(pose.x_m + c * px - s * py, pose.y_m + s * px + c * py)
-        return self._render_corners_bgr(np.asarray(lon), np.asarray(lat))
+        return self._render_corners_bgr(unwrap_lon(np.asarray(lon)), np.asarray(lat))
 
     def _render_corners_bgr(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray | Absent:
         """The canvas (BGR) of the window whose corners are at ``lon``, ``lat`` [4] (WGS84 degrees)."""

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.feather as feather
+import pyarrow.ipc as ipc
 
 from priorkit.errors import LogError
 from priorkit.geometry.projection import AV2_CITY_ORIGINS, av2_city_crs
@@ -25,6 +25,21 @@ __all__ = ["read_av2_log", "av2_map_path", "av2_city_of", "AV2_ATTRIBUTION", "PO
 
 AV2_ATTRIBUTION = "Argoverse 2 data, CC BY-NC-SA 4.0"
 POSE_FILE = "city_SE3_egovehicle.feather"
+
+
+def _read_feather(path: Path) -> pa.Table:
+    """A Feather v2 (Arrow IPC) file as a table; v1 files through ``pyarrow.feather``.
+
+    ``pyarrow.feather`` imports pandas (0.2 s) on first use: Argoverse 2 writes Feather v2, which the
+    IPC reader opens without it.
+    """
+    try:
+        with pa.memory_map(str(path)) as source:
+            return ipc.open_file(source).read_all()
+    except pa.ArrowInvalid:
+        import pyarrow.feather as feather
+
+        return feather.read_table(path)
 _POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m")
 #: Poses per second of an Argoverse 2 sensor log (one per sensor timestamp; the demo log: 165): names the
 #: likely unit of a wrong time column.
@@ -77,7 +92,7 @@ def read_av2_log(log_dir: str | Path, rate_hz: float | None = 10.0, city: str | 
     if not pose_path.is_file():
         raise LogError(f"Argoverse 2 log {log_dir} has no {POSE_FILE}; is this a log folder?")
     try:
-        table = feather.read_table(pose_path)
+        table = _read_feather(pose_path)
     except (pa.ArrowInvalid, OSError) as exc:
         raise LogError(f"{pose_path} cannot be read ({exc}); it may be truncated: re-download the log") from None
     missing = [c for c in _POSE_COLUMNS if c not in table.column_names]
