@@ -238,7 +238,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--baseline", help="another installed priorkit executable to run the same way (round 1)")
     ap.add_argument("--naive-frames", type=int, default=100)
-    ap.add_argument("--repeats", type=int, default=1, help="CLI runs per setting (the best is reported)")
+    ap.add_argument("--repeats", type=int, default=3, help="CLI runs per setting, interleaved (the best is reported)")
     ap.add_argument("--keep", help="keep the work folder here")
     args = ap.parse_args()
     ours = str(Path(sys.executable).parent / "priorkit")
@@ -255,15 +255,17 @@ def main() -> None:
         for name, exe in versions.items():
             run_cli(exe, ["fetch", str(configs[name])], env)
     tiles_dir = _Tiles()
-    for name, exe in versions.items():
-        result["cli"][name] = {}
+    walls: dict[str, dict[int, list[float]]] = {name: {jobs: [] for jobs in args.jobs} for name in versions}
+    # Interleaved (this, baseline, this, baseline, ...) so a busy spell of the machine hits both alike.
+    for r in range(args.repeats):
         for jobs in args.jobs:
-            walls = []
-            for r in range(args.repeats):
+            for name, exe in versions.items():
                 out = work / f"out-{name}-j{jobs}-{r}"
                 shutil.rmtree(out, ignore_errors=True)
-                walls.append(run_cli(exe, ["extract", str(configs[name]), "--out", str(out), "--workers", str(jobs)], env))
-            result["cli"][name][f"j{jobs}_wall_s"] = round(min(walls), 3)
+                walls[name][jobs].append(run_cli(exe, ["extract", str(configs[name]), "--out", str(out), "--workers", str(jobs)], env))
+    for name in versions:
+        result["cli"][name] = {f"j{jobs}_wall_s": round(min(w), 3) for jobs, w in walls[name].items()}
+        result["cli"][name]["runs_s"] = {f"j{jobs}": [round(v, 3) for v in w] for jobs, w in walls[name].items()}
     import pyarrow.parquet as pq
 
     out1 = work / f"out-this-j{args.jobs[0]}-0"
@@ -281,7 +283,7 @@ def main() -> None:
             result["speedup_j2_over_j1"] = round(this["j1_wall_s"] / this["j2_wall_s"], 2)
     if "baseline" in result["cli"]:
         base = result["cli"]["baseline"]
-        result["speedup_over_baseline"] = {k: round(base[k] / this[k], 2) for k in this if k in base}
+        result["speedup_over_baseline"] = {k: round(base[k] / this[k], 2) for k in this if k in base and k.endswith("_s")}
     stage_dir = work / "stages"
     stage_dir.mkdir(exist_ok=True)
     result["stages_us_per_frame"] = stage_costs(extractor, stage_dir)

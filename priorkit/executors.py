@@ -43,8 +43,16 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], workers: int = 1) -> Ite
             yield fn(task)
         return
     ctx = multiprocessing.get_context("fork")
-    with ctx.Pool(processes=min(workers, len(tasks))) as pool:
+    with ctx.Pool(processes=min(workers, len(tasks)), initializer=single_threaded_worker) as pool:
         yield from pool.imap_unordered(fn, tasks, chunksize=1)
+
+
+def single_threaded_worker() -> None:
+    """Keep a worker process to one core: OpenCV's own thread pool (one thread per core by default)
+    would make N workers run N x cores threads and slow each other down."""
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def run_on_ray(

@@ -288,8 +288,49 @@ def resample_split(
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`split_by_length` then :func:`resample_pieces`: every part as exactly ``n_points`` points.
 
+    Computed in one pass over the source polylines: point q of part m of a polyline of length L cut into
+    n parts lies at arc length ``(m + q / (n_points - 1)) · L / n``, which is where resampling the cut
+    part puts it, so the parts are never built. Consecutive parts share their end points exactly.
+
     Returns:
-        (points [K', n_points, 2] float64, source [K'] int64: the input polyline of each part).
+        (points [K', n_points, 2] float64, source [K'] int64: the input polyline of each part, ascending).
     """
-    parts, part_offsets, source = split_by_length(coords, offsets, max_length_m)
-    return resample_pieces(parts, part_offsets, n_points), source
+    coords = np.asarray(coords, dtype=np.float64)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    k = offsets.shape[0] - 1
+    if k == 0 or not np.isfinite(max_length_m):
+        return resample_pieces(coords, offsets, n_points), np.arange(k, dtype=np.int64)
+    d = np.diff(coords, axis=0)
+    seg = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+    ends = offsets[1:-1] - 1
+    seg[ends[(ends >= 0) & (ends < seg.shape[0])]] = 0.0
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    start_c, end_c = cum[offsets[:-1]], cum[offsets[1:] - 1]
+    lengths = end_c - start_c
+    n = np.maximum(1, np.ceil(lengths / max_length_m - 1e-9)).astype(np.int64)
+    if (n == 1).all():
+        return resample_pieces(coords, offsets, n_points), np.arange(k, dtype=np.int64)
+    source = np.repeat(np.arange(k, dtype=np.int64), n)
+    rank = np.arange(source.shape[0]) - np.repeat(np.cumsum(n) - n, n)
+    frac = np.linspace(0.0, 1.0, n_points)
+    part = lengths[source] / n[source]
+    target = start_c[source][:, None] + (rank[:, None] + frac[None, :]) * part[:, None]
+    i = np.searchsorted(cum, target, side="right") - 1
+    lo = offsets[:-1][source][:, None]
+    last = offsets[1:][source][:, None] - 1
+    np.minimum(np.maximum(i, lo, out=i), np.maximum(last - 1, lo), out=i)
+    j = np.minimum(i + 1, last)
+    ci, cj = cum[i], cum[j]
+    seg_len = cj - ci
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(seg_len > 0, (target - ci) / seg_len, 0.0)
+    np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
+    x, y = coords[:, 0], coords[:, 1]
+    out = np.empty(target.shape + (2,))
+    xi, yi = x[i], y[i]
+    out[..., 0] = xi + t * (x[j] - xi)
+    out[..., 1] = yi + t * (y[j] - yi)
+    first_part = np.concatenate([[0], np.cumsum(n)[:-1]])
+    out[first_part, 0] = coords[offsets[:-1]]
+    out[first_part + n - 1, -1] = coords[offsets[1:] - 1]
+    return out, source

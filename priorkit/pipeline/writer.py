@@ -18,6 +18,7 @@ import numpy as np
 
 from priorkit.config import RunConfig
 from priorkit.errors import PriorkitError, ShardError
+from priorkit.executors import single_threaded_worker
 from priorkit.pipeline.extractor import LogExtractor
 from priorkit.pipeline.frames import read_log_frames
 from priorkit.pipeline.outdir import presence_of
@@ -135,6 +136,7 @@ class ShardWriter:
 
     def __call__(self, row: dict[str, Any]) -> dict[str, Any]:
         """The Ray Data map function: a task row in, a JSON result row out."""
+        single_threaded_worker()
         result = self.write(row["log_id"], int(row["shard_index"]), row["positions"], row["entry"])
         return {"result": json.dumps(result_to_json(result))}
 

@@ -60,15 +60,21 @@ def draw_sd_index(segments: EgoSegments, window: EgoWindow, line_width_m: float)
 
     No anti-aliasing: every drawn pixel belongs to exactly one class (the last drawn, in draw order).
     """
-    canvas = np.zeros((window.height_px, window.width_px), dtype=np.uint8)
     if segments.p0.shape[0] == 0:
+        return np.zeros((window.height_px, window.width_px), dtype=np.uint8)
+    return _draw_index_fixed(_fixed_point_segments(segments, window), segments.sd_class, window, line_width_m)
+
+
+def _draw_index_fixed(pts: np.ndarray, sd_class: np.ndarray, window: EgoWindow, line_width_m: float) -> np.ndarray:
+    """:func:`draw_sd_index` from segments already in OpenCV fixed point ([S, 2, 2] int32)."""
+    canvas = np.zeros((window.height_px, window.width_px), dtype=np.uint8)
+    if pts.shape[0] == 0:
         return canvas
     thickness = _cv2_thickness(line_thickness_px(window, line_width_m))
-    pts = _fixed_point_segments(segments, window)
-    present = set(np.unique(segments.sd_class).tolist())
+    counts = np.bincount(sd_class, minlength=len(_PALETTE_LUT))
     for cls in SD_DRAW_ORDER:
-        if cls in present:
-            cv2.polylines(canvas, pts[segments.sd_class == cls], False, cls + 1, thickness, cv2.LINE_8, _SHIFT)
+        if counts[cls]:
+            cv2.polylines(canvas, pts[sd_class == cls], False, cls + 1, thickness, cv2.LINE_8, _SHIFT)
     return canvas
 
 
@@ -180,7 +186,18 @@ class SdRasterPrior(Prior):
         src = self.source
         out: list[Any] = src.absent(len(positions))
         inside, batch = src.segments(positions)
-        if batch is not None:
+        if batch is None:
+            return out
+        if self.antialias:
             for k, j in enumerate(inside.tolist()):
-                out[j] = encode_sd_raster(batch.of_frame(k), src.window, self.line_width_m, self.antialias)
+                out[j] = encode_sd_raster(batch.of_frame(k), src.window, self.line_width_m, antialias=True)
+            return out
+        # Every frame's segments to fixed-point pixels in one pass, then one draw per frame.
+        pts = _fixed_point_segments(batch.segments, src.window)
+        sd_class = batch.segments.sd_class.astype(np.int64)
+        bounds = batch.frame_offsets.tolist()
+        for k, j in enumerate(inside.tolist()):
+            a, b = bounds[k], bounds[k + 1]
+            index = _draw_index_fixed(pts[a:b], sd_class[a:b], src.window, self.line_width_m)
+            out[j] = encode_png_indexed(index, _PALETTE_LUT)
         return out

@@ -183,3 +183,21 @@ def test_split_by_length_inf_and_short_lines_are_unchanged():
     out, out_offsets, source = split_by_length(coords[:3], offsets[:2], 3.5)
     np.testing.assert_allclose(out, [[0, 0], [3, 0], [3, 0.5], [3, 0.5], [3, 4]])
     np.testing.assert_array_equal(out_offsets, [0, 3, 5])
+
+
+def test_resample_split_equals_resampling_the_cut_parts():
+    """The one-pass resample of cut parts equals cutting (split_by_length) and resampling each part."""
+    from priorkit.geometry.polylines import resample_pieces, resample_split, split_by_length
+
+    rng = np.random.default_rng(5)
+    lines = [np.cumsum(rng.normal(size=(m, 2)) * 2, axis=0) for m in (2, 3, 9, 30, 61)]
+    coords = np.concatenate(lines)
+    offsets = np.concatenate([[0], np.cumsum([len(a) for a in lines])])
+    for limit in (0.7, 3.0, 10.0):
+        points, source = resample_split(coords, offsets, 11, limit)
+        parts, part_offsets, part_source = split_by_length(coords, offsets, limit)
+        np.testing.assert_array_equal(source, part_source)
+        np.testing.assert_allclose(points, resample_pieces(parts, part_offsets, 11), rtol=0, atol=1e-9)
+        # Consecutive parts of one polyline share their end points exactly.
+        same = source[1:] == source[:-1]
+        np.testing.assert_array_equal(points[:-1][same, -1], points[1:][same, 0])
