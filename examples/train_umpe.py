@@ -4,7 +4,9 @@ in the paper's metric (vectorised mAP).
 Learned BEV queries stand in for a sensor BEV; UMPE fuses the frame's priors into them; two heads read the
 result: a small MapTR-style vector decoder (:mod:`priorkit.model.map_head`: instance x point queries,
 Hungarian matching, point-order-invariant loss) that outputs map elements, and a dense auxiliary head
-predicting the divider / ped_crossing / boundary raster (MapTRv2's auxiliary BEV segmentation).
+predicting the divider / ped_crossing / boundary raster (MapTRv2's auxiliary BEV segmentation). With
+``--proposals dense`` the decoder is two-stage: its instances start at the dense head's peaks (default
+``learned``: MapTR's learned starting points).
 
     priorkit extract examples/pittsburgh/lanes.toml --out out/lanes --workers 0   # frames along the lanes
     python examples/train_umpe.py out/lanes --threads 1 --out runs/umpe            # train, then score
@@ -55,7 +57,7 @@ from torch.nn import functional as F
 from priorkit.config import HdPerturbation
 from priorkit.model import MAP_CLASSES, PRIOR_ORDER, BevGrid, UMPE, UMPEConfig, alpha_schedule
 from priorkit.model.config import PRIORKIT_CANVAS
-from priorkit.model.map_head import MapElementHead, MapElementOutput, map_element_loss
+from priorkit.model.map_head import MapElementHead, MapElementOutput, dense_proposals, map_element_loss
 from priorkit.priors.hd_vector import perturbation_rng
 
 Batch = dict[str, object]
@@ -95,12 +97,15 @@ class TrainConfig:
     num_queries: int = 30
     num_points: int = 20
     decoder_layers: int = 2
+    proposals: str = "learned"
     log_every: int = 20
     max_polylines: int = 128
     raster_output_stride: int = 16
     encoder_layers: int = 2
 
     def __post_init__(self) -> None:
+        if self.proposals not in ("dense", "learned"):
+            raise ValueError(f"proposals must be dense or learned, got {self.proposals!r}")
         if self.hd_perturb not in ("auto", "on", "off"):
             raise ValueError(f"hd_perturb must be auto, on or off, got {self.hd_perturb!r}")
         if not 0 < self.stage1_fraction <= 1:
@@ -366,6 +371,7 @@ class PriorOnlyMapper(nn.Module):
         heads = 4 if c % 4 == 0 else 1
         self.map_head = MapElementHead(c, g, num_queries=t.num_queries, num_points=t.num_points,
                                        num_classes=len(MAP_CLASSES), layers=t.decoder_layers, heads=heads)
+        self.proposals = t.proposals
 
     def forward(self, batch: Mapping[str, object]) -> MapperOutput:
         """batch -> :class:`MapperOutput`."""
@@ -374,7 +380,11 @@ class PriorOnlyMapper(nn.Module):
         x = self.queries.expand(b, -1, -1, -1).flatten(2).transpose(1, 2)
         out = self.umpe(x, batch)  # type: ignore[arg-type]
         feats = out.x.transpose(1, 2).reshape(b, c, g.height, g.width)
-        return MapperOutput(seg_logits=self.seg_head(feats), elements=self.map_head(out.x), aux_loss=out.aux_loss)
+        seg = self.seg_head(feats)
+        proposals = None
+        if self.proposals == "dense":  # two-stage: instances start at the dense head's peaks
+            proposals = dense_proposals(seg.amax(1), self.map_head.num_queries)
+        return MapperOutput(seg_logits=seg, elements=self.map_head(out.x, proposals), aux_loss=out.aux_loss)
 
 
 def umpe_config_for(train_cfg: TrainConfig) -> UMPEConfig:
@@ -677,7 +687,7 @@ def build_parser() -> argparse.ArgumentParser:
     for f in fields(TrainConfig):
         value = getattr(defaults, f.name)
         kind = type(value)
-        choices = ("auto", "on", "off") if f.name == "hd_perturb" else None
+        choices = {"hd_perturb": ("auto", "on", "off"), "proposals": ("dense", "learned")}.get(f.name)
         parser.add_argument(_flag(f.name), type=kind, default=value, choices=choices, dest=f.name)
     return parser
 

@@ -6,7 +6,10 @@ all Nq·Np queries, a single-level deformable attention into the BEV features (p
 bilinear samples around the query's reference point, at learned offsets with learned weights; MapTR's
 ``MSDeformableAttention`` on one level), and a feed-forward block; then every point query refines its
 reference point (in inverse-sigmoid space, as Deformable DETR does; detached between layers). The class of
-an instance comes from the mean of its point queries, with one extra "no element" class (DETR).
+an instance comes from the mean of its point queries, with one extra "no element" class (DETR). Where the
+instances start is learned (MapTR) or, two-stage as in Deformable DETR, given per frame as proposals (the
+example takes the peaks of its dense head, :func:`dense_proposals`): then each instance's points start on
+a short learned line through its proposal, whose BEV feature joins the instance's queries.
 
 Points are predicted as (u, v) in [0, 1]^2 over the BEV grid (u along columns, v along rows, 0 and 1 the
 grid's outer edges) and returned in metres in the grid's metric frame (the ego frame on the priorkit
@@ -127,6 +130,11 @@ class MapElementHead(nn.Module):
         self.instance_embed = nn.Embedding(num_queries, channels)
         self.point_embed = nn.Embedding(num_points, channels)
         self.reference = nn.Linear(channels, 2)
+        # With proposals: point j starts at the proposal plus a learned offset (logit space), on a short
+        # line at first; the proposal's BEV feature joins the content of its queries.
+        line = torch.linspace(-0.3, 0.3, num_points)
+        self.point_offsets = nn.Parameter(torch.stack([torch.zeros(num_points), line], -1))
+        self.proposal_proj = nn.Linear(channels, channels)
         self.position = nn.Sequential(nn.Linear(4 * 8, channels), nn.GELU(), nn.Linear(channels, channels))
         self.layers = nn.ModuleList(
             [DecoderLayer(channels, heads, sampling_points, ffn_dim or 2 * channels) for _ in range(layers)])
@@ -135,11 +143,18 @@ class MapElementHead(nn.Module):
         for head in self.point_heads:
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)
-        nn.init.uniform_(self.reference.weight, -1.0, 1.0)  # references spread over the grid at start
+        # References spread over the grid at start, not saturated at its edges: the query embeddings are
+        # N(0, 2) per channel, so logits ~ N(0, 1.5^2) and the sigmoid covers about [0.05, 0.95].
+        nn.init.normal_(self.reference.weight, std=1.5 / math.sqrt(2 * channels))
         nn.init.zeros_(self.reference.bias)
 
-    def forward(self, bev: Tensor) -> MapElementOutput:
-        """bev [B, H·W, C] (row-major over ``grid``) -> :class:`MapElementOutput`."""
+    def forward(self, bev: Tensor, proposals_uv: Tensor | None = None) -> MapElementOutput:
+        """bev [B, H·W, C] (row-major over ``grid``) -> :class:`MapElementOutput`.
+
+        ``proposals_uv`` [B, Nq, 2] (u, v) in [0, 1], optional: where each instance starts (two-stage, as in
+        Deformable DETR: e.g. the peaks of a dense head, :func:`dense_proposals`); without it the starting
+        points are learned, the same for every frame (MapTR).
+        """
         g = self.grid
         b = bev.shape[0]
         if bev.shape[1:] != (g.num_tokens, self.channels):
@@ -148,7 +163,17 @@ class MapElementHead(nn.Module):
         nq, np_ = self.num_queries, self.num_points
         q = (self.instance_embed.weight[:, None, :] + self.point_embed.weight[None, :, :]).reshape(1, nq * np_, -1)
         q = q.expand(b, -1, -1)
-        ref = torch.sigmoid(self.reference(q))  # [B, L, 2]
+        if proposals_uv is None:
+            ref = torch.sigmoid(self.reference(q))  # [B, L, 2]
+        else:
+            if proposals_uv.shape != (b, nq, 2):
+                raise ValueError(f"proposals_uv must be [{b}, {nq}, 2], got {tuple(proposals_uv.shape)}")
+            centre = proposals_uv.detach().clamp(1e-3, 1 - 1e-3)
+            ref = torch.sigmoid(_inverse_sigmoid(centre)[:, :, None, :] + self.point_offsets[None, None])
+            ref = ref.reshape(b, nq * np_, 2)
+            feat = F.grid_sample(value_map, (2 * centre - 1)[:, :, None, :], mode="bilinear",
+                                 align_corners=False)[..., 0].transpose(1, 2)  # [B, Nq, C]
+            q = q + self.proposal_proj(feat).repeat_interleave(np_, dim=1)
         points, logits = [], []
         for layer, point_head, class_head in zip(self.layers, self.point_heads, self.class_heads):
             q = layer(q, self.position(_sine_features(ref)), ref, value_map)
@@ -184,6 +209,20 @@ class MapElementHead(nn.Module):
         score, cls = probs.max(-1)
         pts = self.uv_to_metric(output.points_uv[-1])
         return [(pts[i].cpu().numpy(), cls[i].cpu().numpy(), score[i].cpu().numpy()) for i in range(pts.shape[0])]
+
+
+def dense_proposals(score_map: Tensor, num: int) -> Tensor:
+    """The ``num`` highest local maxima (3 x 3) of a score map [B, H, W] as (u, v) cell centres [B, num, 2]
+    (detached; a map with fewer peaks fills up with its next best cells)."""
+    b, h, w = score_map.shape
+    s = score_map.detach()
+    peaks = s == F.max_pool2d(s[:, None], 3, stride=1, padding=1)[:, 0]
+    ranked = torch.where(peaks, s + 1.0, s).flatten(1)  # peaks first, then the rest by score
+    idx = ranked.topk(min(num, h * w), dim=1).indices
+    if idx.shape[1] < num:
+        idx = torch.cat([idx, idx[:, :1].expand(-1, num - idx.shape[1])], 1)
+    rows, cols = idx // w, idx % w
+    return torch.stack([(cols.to(s.dtype) + 0.5) / w, (rows.to(s.dtype) + 0.5) / h], -1)
 
 
 # ------------------------------------------------------------------------------------------ loss

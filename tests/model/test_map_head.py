@@ -104,3 +104,31 @@ def test_frames_without_ground_truth_are_left_out_and_gradients_flow() -> None:
     loss.backward()
     assert bev.grad is not None and float(bev.grad[0].abs().sum()) > 0
     assert float(bev.grad[1].abs().sum()) == 0  # frame 1 has no ground truth: no signal from it
+
+
+def test_dense_proposals_are_the_peaks_first() -> None:
+    from priorkit.model.map_head import dense_proposals
+
+    score = torch.zeros(1, 4, 6)
+    score[0, 1, 4] = 0.9  # a peak
+    score[0, 1, 3] = 0.8  # beside it: not a peak
+    score[0, 3, 0] = 0.5  # another peak
+    uv = dense_proposals(score, 3)
+    assert uv.shape == (1, 3, 2)
+    torch.testing.assert_close(uv[0, 0], torch.tensor([(4 + 0.5) / 6, (1 + 0.5) / 4]))
+    torch.testing.assert_close(uv[0, 1], torch.tensor([(0 + 0.5) / 6, (3 + 0.5) / 4]))
+    assert dense_proposals(score, 30).shape == (1, 30, 2)  # more than the map's cells: filled up
+
+
+def test_instances_start_at_their_proposals() -> None:
+    """With proposals, instance i's middle point starts exactly at proposal i (the learned offsets are a
+    line through it, zero in the middle) and the point heads start at zero."""
+    head = _head()
+    proposals = torch.tensor([[[0.2, 0.3], [0.7, 0.6], [0.5, 0.5], [0.1, 0.9], [0.9, 0.1], [0.4, 0.8]]])
+    with torch.no_grad():
+        out = head(torch.randn(1, PRIORKIT_CANVAS.num_tokens, 16), proposals)
+        learned = head(torch.randn(1, PRIORKIT_CANVAS.num_tokens, 16))
+    torch.testing.assert_close(out.points_uv[0][0, :, 2], proposals[0])
+    assert not torch.allclose(learned.points_uv[0][0, :, 2], proposals[0], atol=0.05)
+    with pytest.raises(ValueError, match="proposals_uv"):
+        head(torch.randn(1, PRIORKIT_CANVAS.num_tokens, 16), proposals[:, :3])
