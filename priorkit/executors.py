@@ -42,17 +42,28 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], workers: int = 1) -> Ite
         for task in tasks:
             yield fn(task)
         return
+    import cv2
+
     ctx = multiprocessing.get_context("fork")
-    with ctx.Pool(processes=min(workers, len(tasks)), initializer=single_threaded_worker) as pool:
-        yield from pool.imap_unordered(fn, tasks, chunksize=1)
+    # One OpenCV thread per worker (its pool has one per core by default: N workers would run N x cores
+    # threads). Set in this process before forking: changing it in a forked child whose parent's OpenCV
+    # pool was running can hang the child.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with ctx.Pool(processes=min(workers, len(tasks))) as pool:
+            yield from pool.imap_unordered(fn, tasks, chunksize=1)
+    finally:
+        cv2.setNumThreads(threads)
 
 
 def single_threaded_worker() -> None:
-    """Keep a worker process to one core: OpenCV's own thread pool (one thread per core by default)
-    would make N workers run N x cores threads and slow each other down."""
+    """Keep this worker process (a Ray actor) to one core: OpenCV's own thread pool has one thread per
+    core by default, so N workers on a node would run N x cores threads and slow each other down."""
     import cv2
 
-    cv2.setNumThreads(1)
+    if cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
 
 
 def run_on_ray(

@@ -81,7 +81,7 @@ def test_plan_fetch_extract_with_every_prior(tmp_path, monkeypatch):
         refused = runner.invoke(app, ["extract", str(cfg), "--out", str(out)])
         assert refused.exit_code == 1, refused.output
         said = refused.output.replace("\n", "")
-        assert f"{entry['satellite']['tiles_needed']} tile(s) not cached" in said and "priorkit fetch" in said
+        assert f"{entry['satellite']['tiles_needed']} satellite tile(s)" in said and "priorkit fetch" in said
         assert "Overpass" in said and not list(out.glob("*.parquet"))
         # --allow-missing: extract runs offline, records why priors are absent and says so at the end.
         offline = runner.invoke(app, ["extract", str(cfg), "--out", str(out), "--allow-missing"])

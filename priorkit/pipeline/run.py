@@ -18,7 +18,16 @@ from priorkit.config import RunConfig
 from priorkit.errors import ConfigError, MissingFetchError, PriorkitError
 from priorkit.executors import run_tasks
 from priorkit.pipeline.frames import iter_entries, shard_tasks
-from priorkit.pipeline.outdir import FETCH_REASONS, adopt_shards, ensure_out_dir, log_inputs, prepare_out_dir, shard_status
+from priorkit.pipeline.outdir import (
+    FETCH_REASONS,
+    adopt_shards,
+    ensure_out_dir,
+    log_inputs,
+    prepare_out_dir,
+    shard_status,
+    twin_source,
+    write_twin,
+)
 from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, result_from_row, set_local_writer
 from priorkit.shards.manifest import Manifest, ShardEntry, shard_stem
 from priorkit.sources.logs import LogFrames
@@ -37,7 +46,9 @@ class ExtractReport:
     ``written``: the shard files written now; ``skipped``: shard stems already finished (sha256 checked);
     ``repaired``: stems whose files no longer matched the manifest and were extracted again;
     ``redone_incomplete``: stems extracted again because a prior was missing for want of a fetch;
-    ``adopted``: finished files a killed run left unlisted, now listed; ``missing_fetch``: what the cache
+    ``adopted``: finished files a killed run left unlisted, now listed; ``converted``: files of a format the
+    run asks for that a finished shard lacked, written from its verified file in another format (Parquet ->
+    MCAP, say) without extracting it again; ``missing_fetch``: what the cache
     lacked at the start (with ``allow_missing``); ``presence``: ``{prior: {"present" or reason: frames}}``
     over every shard of the run's logs in the manifest.
     """
@@ -50,6 +61,7 @@ class ExtractReport:
     repaired: list[str] = field(default_factory=list)
     redone_incomplete: list[str] = field(default_factory=list)
     adopted: list[str] = field(default_factory=list)
+    converted: list[ShardEntry] = field(default_factory=list)
     missing_fetch: dict[str, int] = field(default_factory=dict)
     presence: dict[str, dict[str, int]] = field(default_factory=dict)
 
@@ -170,6 +182,9 @@ def _extract_locked(
             if status == "done":
                 report.skipped.append(stem)
                 continue
+            twin = twin_source(manifest, out_dir, frames.log_id, shard_index, formats) if status == "missing" else None
+            if twin is not None and _convert(state, *twin):
+                continue
             if status == "damaged":
                 log.warning("shard %s no longer matches the sha256 in the manifest (damaged since it was written); "
                             "extracting it again", stem)
@@ -208,6 +223,23 @@ def _extract_locked(
     return report
 
 
+def _convert(state: "_RunState", source: ShardEntry, missing: list[str]) -> bool:
+    """Write a finished shard's missing formats from its verified file; False (extract it) if that fails."""
+    written = []
+    try:
+        for fmt in missing:
+            written.append(write_twin(state.out_dir, source, fmt))
+    except Exception as exc:  # an unreadable source: extracting the shard again rewrites every format
+        log.warning("shard %s: cannot write its %s from %s (%s); extracting it again", source.name.rsplit(".", 1)[0],
+                    "/".join(missing), source.name, exc)
+        return False
+    for entry in written:
+        state.manifest.add(entry)
+        state.report.converted.append(entry)
+    state.manifest.save(state.out_dir)
+    return True
+
+
 def _check_fetched(config: RunConfig, logs: list[LogFrames], allow_missing: bool, report: ExtractReport) -> None:
     """Compare the cache with what the logs' pending shards need; refuse or record what is missing.
 
@@ -226,11 +258,11 @@ def _check_fetched(config: RunConfig, logs: list[LogFrames], allow_missing: bool
         if config.sd is not None and config.sd.overpass is not None:
             path = merged_path(config.sd.overpass, log_bbox_lonlat(frames, config.window), config.cache.dir, config.sd.overpass_tile_deg)
             if not path.exists():
-                missing["Overpass area(s) not fetched"] = missing.get("Overpass area(s) not fetched", 0) + 1
+                missing["Overpass area(s)"] = missing.get("Overpass area(s)", 0) + 1
         if http_tiles:
             tile_plan = plan_tiles(sat, config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad, config.cache.dir)
             if tile_plan.missing:
-                missing["tile(s) not cached"] = missing.get("tile(s) not cached", 0) + tile_plan.missing
+                missing["satellite tile(s)"] = missing.get("satellite tile(s)", 0) + tile_plan.missing
     if not missing:
         return
     report.missing_fetch = missing
