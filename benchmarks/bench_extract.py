@@ -151,7 +151,7 @@ def stage_costs(extractor, out: Path) -> dict[str, float]:
             # by clearing the one-shard caches first.
             for src in {id(getattr(p, "source", None)): getattr(p, "source", None) for p in extractor.priors.values()}.values():
                 if src is not None and hasattr(src, "_last"):
-                    src._last[0] = None
+                    src._last.clear()
             t = time.perf_counter()
             prior.extract(positions)
             totals[name] = totals.get(name, 0.0) + time.perf_counter() - t
@@ -265,7 +265,7 @@ def main() -> None:
                 walls[name][jobs].append(run_cli(exe, ["extract", str(configs[name]), "--out", str(out), "--workers", str(jobs)], env))
     for name in versions:
         result["cli"][name] = {f"j{jobs}_wall_s": round(min(w), 3) for jobs, w in walls[name].items()}
-        result["cli"][name]["runs_s"] = {f"j{jobs}": [round(v, 3) for v in w] for jobs, w in walls[name].items()}
+        result["cli"][name]["all_runs"] = {f"j{jobs}": [round(v, 3) for v in w] for jobs, w in walls[name].items()}
     import pyarrow.parquet as pq
 
     out1 = work / f"out-this-j{args.jobs[0]}-0"

@@ -35,6 +35,7 @@ __all__ = [
     "NOT_CONFIGURED",
     "PRIOR_NAMES",
     "LogContext",
+    "LastAnswer",
     "Prior",
 ]
 
@@ -120,6 +121,29 @@ class LogContext:
         if key not in self._shared:
             self._shared[key] = build()
         return self._shared[key]
+
+
+class LastAnswer:
+    """The answer for the last ``positions`` (a shard's frames) that a shared source computed.
+
+    Two priors that read one source (SD vector and SD raster; HD prior and ground truth) extract the same
+    shard one after the other: the second gets the first's gather or crop instead of redoing it.
+    """
+
+    def __init__(self) -> None:
+        self._entry: tuple[bytes, Any] | None = None
+
+    def get(self, positions: np.ndarray, compute: Callable[[], _T]) -> _T:
+        """``compute()``'s value for ``positions`` [F] int64, computed once per distinct array."""
+        key = np.asarray(positions, dtype=np.int64).tobytes()
+        entry = self._entry  # one tuple, swapped whole: safe with threads too
+        if entry is None or entry[0] != key:
+            entry = self._entry = (key, compute())
+        return entry[1]
+
+    def clear(self) -> None:
+        """Forget the last answer."""
+        self._entry = None
 
 
 class Prior(abc.ABC):

@@ -19,7 +19,6 @@ shard size, the order or number of workers, or the executor. The applied offset 
 
 from __future__ import annotations
 
-import math
 import zlib
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,9 +26,8 @@ from typing import Any
 import numpy as np
 
 from priorkit.config import EgoWindow, HdPerturbation, RunConfig
-from priorkit.errors import ConfigError
 from priorkit.geometry.polylines import resample_split
-from priorkit.priors.base import Absent, LogContext, Prior, VectorPrior
+from priorkit.priors.base import Absent, LastAnswer, LogContext, Prior, VectorPrior
 from priorkit.schemas import ElementClass
 from priorkit.sources.hd_loader import load_hd_map
 from priorkit.sources.hd_map import FramePieces, HdMap
@@ -43,7 +41,6 @@ __all__ = [
     "AT_MAP_CROP",
     "perturbation_rng",
     "perturbation_offset",
-    "check_perturbation",
 ]
 
 NO_HD_MAP = "no HD map for this log"
@@ -65,18 +62,6 @@ def perturbation_offset(rng: np.random.Generator, perturb: HdPerturbation) -> tu
     return (float(draw[0] * perturb.sigma_x_m), float(draw[1] * perturb.sigma_y_m), float(draw[2] * perturb.sigma_theta_rad))
 
 
-def check_perturbation(perturb: HdPerturbation | None) -> None:
-    """Raise :class:`ConfigError` if a sigma is negative or not finite, or dropout is outside [0, 1]."""
-    if perturb is None:
-        return
-    for name in ("sigma_x_m", "sigma_y_m", "sigma_theta_rad"):
-        value = getattr(perturb, name)
-        if not (math.isfinite(value) and value >= 0):
-            raise ConfigError(f"[hd.perturb] {name} must be a finite number >= 0, got {value!r}")
-    if not 0.0 <= perturb.dropout <= 1.0:
-        raise ConfigError(f"[hd.perturb] dropout must be within [0, 1], got {perturb.dropout!r}")
-
-
 @dataclass
 class HdSource:
     """A log's HD map as the HD prior and the ground truth read it, built once per log.
@@ -90,7 +75,7 @@ class HdSource:
     window: EgoWindow
     hd_map: HdMap | None
     status: list[str | None]
-    _last: list = field(default_factory=lambda: [None], repr=False)
+    _last: LastAnswer = field(default_factory=LastAnswer, repr=False)
 
     @classmethod
     def for_log(cls, context: LogContext) -> "HdSource":
@@ -128,16 +113,13 @@ class HdSource:
         The last answer is kept, so the HD prior and the ground truth of one shard share one crop.
         """
         positions = np.asarray(positions, dtype=np.int64)
-        key = positions.tobytes()
-        last = self._last[0]
-        if last is not None and last[0] == key:
-            return last[1]
         f, w = self.frames, self.window
-        pieces = self.hd_map.elements.crop_frames(
-            f.x_m[positions], f.y_m[positions], f.yaw_rad[positions], w.half_length_m, w.half_width_m
+        return self._last.get(
+            positions,
+            lambda: self.hd_map.elements.crop_frames(
+                f.x_m[positions], f.y_m[positions], f.yaw_rad[positions], w.half_length_m, w.half_width_m
+            ),
         )
-        self._last[0] = (key, pieces)
-        return pieces
 
     def describe(self) -> dict[str, Any] | None:
         """The map's description (None: no map)."""
@@ -150,7 +132,6 @@ class HdVectorPrior(Prior):
     name = "hd"
 
     def __init__(self, source: HdSource, perturb: HdPerturbation | None = None):
-        check_perturbation(perturb)
         self.source = source
         self.perturb = perturb
 
@@ -160,10 +141,9 @@ class HdVectorPrior(Prior):
 
     @classmethod
     def for_log(cls, context: LogContext) -> "HdVectorPrior":
-        """The HD prior of a log.
+        """The HD prior of a log (the perturbation settings were checked when the config was built).
 
         Raises:
-            ConfigError: a perturbation sigma is negative or not finite, or dropout is outside [0, 1].
             MapError: the log's map file is malformed.
         """
         return cls(HdSource.for_log(context), context.config.hd.perturb)

@@ -23,7 +23,7 @@ import numpy as np
 from priorkit.config import EgoWindow, RunConfig
 from priorkit.geometry.polylines import clip_segments_to_box, resample_split
 from priorkit.geometry.projection import LogCRS
-from priorkit.priors.base import Absent, LogContext, Pose, Prior, VectorPrior
+from priorkit.priors.base import Absent, LastAnswer, LogContext, Pose, Prior, VectorPrior
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import RoadNetwork
 from priorkit.sources.osm_log import osm_roads_for_log, projected_roads
@@ -231,7 +231,7 @@ class SdSource:
     chunk_offsets: np.ndarray
     chunks: np.ndarray
     description: dict[str, Any]
-    _last: list = field(default_factory=lambda: [None], repr=False)
+    _last: LastAnswer = field(default_factory=LastAnswer, repr=False)
 
     @classmethod
     def for_log(cls, context: LogContext) -> "SdSource":
@@ -269,17 +269,15 @@ class SdSource:
         The last answer is kept, so the SD vector and SD raster priors of one shard share one gather.
         """
         positions = np.asarray(positions, dtype=np.int64)
-        key = positions.tobytes()
-        last = self._last[0]
-        if last is not None and last[0] == key:
-            return last[1]
-        inside = np.flatnonzero(self.covered[positions]) if self.network is not None else np.zeros(0, np.int64)
-        batch = None
-        if inside.size:
+
+        def gather() -> tuple[np.ndarray, BatchSegments | None]:
+            inside = np.flatnonzero(self.covered[positions]) if self.network is not None else np.zeros(0, np.int64)
+            if not inside.size:
+                return inside, None
             f = self.frames
-            batch = batch_segments(self.network, self.chunk_offsets, self.chunks, positions[inside], f.x_m, f.y_m, f.yaw_rad)
-        self._last[0] = (key, (inside, batch))
-        return inside, batch
+            return inside, batch_segments(self.network, self.chunk_offsets, self.chunks, positions[inside], f.x_m, f.y_m, f.yaw_rad)
+
+        return self._last.get(positions, gather)
 
     def absent(self, n: int) -> list[Any]:
         """The value of ``n`` frames before any is filled: the log's reason, or outside the coverage."""
