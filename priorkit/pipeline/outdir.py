@@ -39,6 +39,8 @@ __all__ = [
     "run_inputs",
     "log_inputs",
     "shard_status",
+    "twin_source",
+    "write_twin",
     "adopt_shards",
     "presence_of",
     "fingerprint",
@@ -167,6 +169,65 @@ def shard_status(manifest: Manifest, out_dir: Path, log_id: str, shard_index: in
         if incomplete_reasons(entry, FETCH_REASONS):
             return "incomplete"
     return "done"
+
+
+def twin_source(
+    manifest: Manifest, out_dir: Path, log_id: str, shard_index: int, formats: Sequence[str]
+) -> tuple[ShardEntry, list[str]] | None:
+    """The finished file of a shard from which its missing formats can be written, and those formats.
+
+    A shard listed in one format (say Parquet) whose file is whole (size and sha256 as in the manifest)
+    and complete (no prior absent for want of a fetch), but whose other configured formats are missing,
+    needs no extraction: its twin is converted from that file (:func:`write_twin`). Parquet is preferred
+    as the source. None where no format is finished, or none is missing.
+    """
+    stem = shard_stem(log_id, shard_index)
+    finished, missing = [], []
+    for fmt in sorted(set(formats) | {e.format for e in manifest.shards.values() if e.name.startswith(stem + ".")},
+                      key=lambda f: f != "parquet"):
+        entry = manifest.shards.get(f"{stem}.{fmt}")
+        path = out_dir / f"{stem}.{fmt}"
+        if entry is None or not path.exists():
+            if fmt in formats:
+                missing.append(fmt)
+        elif path.stat().st_size == entry.bytes and sha256_of_file(path) == entry.sha256 and not incomplete_reasons(entry, FETCH_REASONS):
+            finished.append(entry)
+    return (finished[0], missing) if finished and missing else None
+
+
+def write_twin(out_dir: Path, source: ShardEntry, fmt: str) -> ShardEntry:
+    """Write a finished shard again in another format, from its verified file (no extraction).
+
+    The MCAP twin of a Parquet shard (or the Parquet twin of an MCAP one) holds the same rows and the
+    same priorkit metadata, so it is the file an extract writing both formats would have written.
+
+    Raises:
+        ShardError: the source file cannot be read.
+    """
+    from priorkit.shards.mcap import read_mcap_shard, write_mcap_shard
+    from priorkit.shards.parquet import read_parquet_shard, write_parquet_shard
+
+    src = out_dir / source.name
+    table, metadata = read_parquet_shard(src) if source.format == "parquet" else read_mcap_shard(src)
+    path = out_dir / f"{shard_stem(source.log_id, source.shard_index)}.{fmt}"
+    if fmt == "parquet":
+        write_parquet_shard(table, path)
+    elif fmt == "mcap":
+        write_mcap_shard(table, metadata, path)
+    else:  # pragma: no cover - OutputConfig allows only these two
+        raise ShardError(f"unknown shard format {fmt!r}")
+    return ShardEntry(
+        name=path.name,
+        format=fmt,
+        log_id=source.log_id,
+        shard_index=source.shard_index,
+        frames=source.frames,
+        sha256=sha256_of_file(path),
+        bytes=path.stat().st_size,
+        first_frame_index=source.first_frame_index,
+        last_frame_index=source.last_frame_index,
+        presence=source.presence,
+    )
 
 
 def adopt_shards(manifest: Manifest, out_dir: Path, config_hash: str, log_id: str, shard_indices: Sequence[int], formats: Sequence[str]) -> list[str]:
