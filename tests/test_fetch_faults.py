@@ -336,7 +336,9 @@ def test_long_waits_are_shown_at_warning_with_the_host_only(tmp_path, caplog, mo
     host = f"127.0.0.1:{server.port}"
     shown = [r for r in caplog.records if r.levelno == logging.WARNING and r.getMessage().startswith("waiting")]
     pauses = [r.getMessage() for r in shown if "Retry-After" in r.getMessage()]
-    assert len(pauses) == 1 and pauses[0].startswith(f"waiting 1 s for {host}: HTTP 429")  # once, not per worker
+    # One notice per pause, not per worker waiting in it: both 429s land in one pause when they arrive
+    # together, in two when a busy machine sends the second request after the first pause ended.
+    assert 1 <= len(pauses) <= 2 and all(p.startswith(f"waiting 1 s for {host}: HTTP 429") for p in pauses)
     backoffs = [r.getMessage() for r in shown if "retry 1 of 2" in r.getMessage()]
     assert len(backoffs) == 1 and "HTTP 503" in backoffs[0]
     assert all(r.priorkit_wait["host"] == host for r in shown)
