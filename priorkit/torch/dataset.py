@@ -179,7 +179,7 @@ class PriorDataset(Dataset):
     """Map-style dataset over the shards of an output folder: one sample per frame (see module doc).
 
     Args:
-        root_or_manifest: the output folder of ``priorkit extract``, or its ``manifest.json``.
+        root_or_manifest: the output folder of ``priorkit extract``, or its ``_manifest.json``.
         priors: which priors to read, a subset of ("hd", "sd", "satellite", "sd_raster"); the others are
             not read and are reported absent.
         max_polylines: keep at most this many polylines per vector prior (the ones nearest to the ego,
