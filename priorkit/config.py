@@ -498,6 +498,7 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
         if name == "satellite" and isinstance(table.get("tiles"), str):
             table = dict(table)
             table["tiles"] = _resolve_local_tiles(table["tiles"], base)
+            _check_tile_template(table["tiles"], where)
         sections[name] = _build(cls, table, name, where, base)
     return RunConfig(path=path, **sections)
 
@@ -509,6 +510,18 @@ def _resolve_local_tiles(tiles: str, base: Path) -> str:
             raw = Path(tiles[len(prefix):])
             return prefix + str(raw if raw.is_absolute() else base / raw)
     return tiles
+
+
+def _check_tile_template(tiles: str, where: str) -> None:
+    """An URL template is checked when the config loads (a literal ``access_token=...`` in it, a missing
+    ``{z}``), not first by the shard that needs a tile."""
+    if tiles.startswith(("http://", "https://")):
+        from priorkit.sources.tiles import parse_tile_source
+
+        try:
+            parse_tile_source(tiles)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
 
 
 def _reject_secrets(table: dict[str, Any], section: str, where: str) -> None:

@@ -87,6 +87,9 @@ def read_av2_log(log_dir: str | Path, rate_hz: float | None = 10.0, city: str | 
     """
     log_dir = Path(log_dir)
     pose_path = log_dir / POSE_FILE
+    if log_dir.is_file():
+        raise LogError(f"{log_dir} is a file, not an Argoverse 2 log folder; [frames] logs must name log folders "
+                       "(for a GPS log file set [frames] source = \"gps\")")
     if not log_dir.is_dir():
         raise LogError(f"Argoverse 2 log folder {log_dir} does not exist; check [frames] logs in the config")
     if not pose_path.is_file():

@@ -145,6 +145,9 @@ def read_nuscenes_scenes(
     """
     dataroot = Path(dataroot)
     folder = dataroot / version
+    if dataroot.is_file():
+        raise LogError(f"{dataroot} is a file, not a nuScenes dataroot; set [frames] logs to the folder that holds "
+                       f"{version}/ and maps/")
     if not folder.is_dir():
         raise LogError(
             f"nuScenes tables folder {folder} does not exist; set [frames] logs to the dataroot and "
