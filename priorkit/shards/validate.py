@@ -52,8 +52,15 @@ class ValidationReport:
 
     out_dir: Path
     problems: list[Problem] = field(default_factory=list)
+    #: Shard files checked (a shard written as Parquet and MCAP is two files).
     shards_checked: int = 0
+    #: Frames decoded and checked, over every file (a frame in both formats counts twice).
     frames_checked: int = 0
+    deep: bool = True
+    #: Shard (stem) -> the frames the manifest lists for it, for every shard with a file on disk.
+    shard_frames: dict[str, int] = field(default_factory=dict)
+    #: Shards (stems) one of whose files has a problem.
+    bad_shards: set[str] = field(default_factory=set)
 
     @property
     def ok(self) -> bool:
@@ -69,9 +76,29 @@ class ValidationReport:
         return [str(p) for p in self.problems] + [self.summary()]
 
     def summary(self) -> str:
-        """``N shard(s), F frame(s) checked: ok`` or ``...: K problem(s)``."""
-        head = f"{self.out_dir}: {self.shards_checked} shard(s), {self.frames_checked} frame(s) checked"
-        return f"{head}: ok" if self.ok else f"{head}: {len(self.problems)} problem(s)"
+        """``DIR: N shard(s) in M file(s) checked, F frames: ok``, or how many frames lie in shards without a
+        problem and how many problems there are. Frames count once per shard, whatever its formats."""
+        how = "" if self.deep else " (size and sha256 only)"
+        head = f"{self.out_dir}: {len(self.shard_frames)} shard(s) in {self.shards_checked} file(s) checked{how}"
+        frames = sum(self.shard_frames.values())
+        if self.ok:
+            return f"{head}, {frames} frames: ok"
+        good = sum(n for stem, n in self.shard_frames.items() if stem not in self.bad_shards)
+        return f"{head}; {good} of {frames} frames in shards without a problem; {len(self.problems)} problem(s)"
+
+    def to_json(self) -> dict[str, Any]:
+        """The report as JSON (``priorkit validate --json``)."""
+        return {
+            "dir": str(self.out_dir),
+            "ok": self.ok,
+            "deep": self.deep,
+            "shards": len(self.shard_frames),
+            "files": self.shards_checked,
+            "frames": sum(self.shard_frames.values()),
+            "frames_in_good_shards": sum(n for s, n in self.shard_frames.items() if s not in self.bad_shards),
+            "problems": [{"path": p.path, "kind": p.kind, "message": p.message} for p in self.problems],
+            "summary": self.summary(),
+        }
 
 
 def _rewrite_hint(out_dir: Path) -> str:
@@ -146,12 +173,28 @@ def _check_shard(report: ValidationReport, out_dir: Path, entry: ShardEntry, dee
                    "with the same config to rewrite it")
         return
     report.shards_checked += 1
+    stem = entry.name.rsplit(".", 1)[0]
+    report.shard_frames[stem] = max(report.shard_frames.get(stem, 0), entry.frames)
+    before = len(report.problems)
+    try:
+        _check_file(report, path, entry, deep)
+    finally:
+        if len(report.problems) > before:
+            report.bad_shards.add(stem)
+
+
+def _check_file(report: ValidationReport, path: Path, entry: ShardEntry, deep: bool) -> None:
+    """One problem at most per way a file can be wrong: a file whose bytes are not the ones written is
+    corrupt, and decoding it adds nothing the user can act on."""
+    out_dir = path.parent
     size = path.stat().st_size
     if size != entry.bytes:
         what = "truncated" if size < entry.bytes else "longer than written"
         report.add(path, "corrupt", f"{what}: {size} bytes, the manifest says {entry.bytes}; {_rewrite_hint(out_dir)}")
-    elif sha256_of_file(path) != entry.sha256:
+        return
+    if sha256_of_file(path) != entry.sha256:
         report.add(path, "corrupt", f"its sha256 does not match the manifest (damaged or modified); {_rewrite_hint(out_dir)}")
+        return
     if not deep:
         return
     try:
@@ -160,10 +203,18 @@ def _check_shard(report: ValidationReport, out_dir: Path, entry: ShardEntry, dee
         report.add(path, "schema", f"{exc}")
         return
     except Exception as exc:  # a damaged file can make the Parquet / MCAP readers raise anything
-        detail = str(exc).split("; run `priorkit validate")[0]
-        report.add(path, "corrupt", f"cannot be decoded ({type(exc).__name__}: {detail}); {_rewrite_hint(out_dir)}")
+        report.add(path, "corrupt", f"cannot be decoded ({type(exc).__name__}: {_without_hints(str(exc))}); {_rewrite_hint(out_dir)}")
         return
     _check_table(report, path, entry, table, md)
+
+
+_HINT = re.compile(r"[;:,]?\s*(?:it is truncated or corrupt:?\s*)?(?:run `priorkit validate|re-extract it).*$")
+
+
+def _without_hints(message: str) -> str:
+    """A reader's error without its advice to run ``priorkit validate`` (this is it) or to re-extract (the
+    problem line says how)."""
+    return _HINT.sub("", message).strip()
 
 
 def _check_foreign(report: ValidationReport, out_dir: Path, manifest: Manifest) -> None:
@@ -189,7 +240,7 @@ def validate_dir(out_dir: str | Path, *, deep: bool = True) -> ValidationReport:
     Never raises for a problem in the folder: it is reported.
     """
     out_dir = Path(out_dir)
-    report = ValidationReport(out_dir)
+    report = ValidationReport(out_dir, deep=deep)
     if not out_dir.is_dir():
         report.add(out_dir, "missing", "no such folder; pass the --out folder of `priorkit extract`")
         return report
