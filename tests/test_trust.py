@@ -146,8 +146,9 @@ def test_the_output_format_is_not_part_of_the_config_hash(tmp_path):
     extract(cfg, tmp_path)
     parquet = {n: sha256_of_file(tmp_path / n) for n in load_manifest(tmp_path).shards}
     # Adding MCAP to a Parquet output is the same run: no "another config", the Parquet bytes unchanged.
+    # Nothing is extracted again: each MCAP file is converted from its finished Parquet shard.
     report = extract(both, tmp_path)
-    assert report.ok and sorted(e.format for e in report.written).count("mcap") == 2
+    assert report.ok and report.written == [] and sorted(e.format for e in report.converted) == ["mcap", "mcap"]
     assert {n: sha256_of_file(tmp_path / n) for n in parquet} == parquet
     assert validate_dir(tmp_path).ok
 

@@ -17,7 +17,8 @@ __all__ = ["fetch", "FetchSummary"]
 
 @dataclass
 class FetchSummary:
-    """What one fetch run did, per log: the Overpass file and the tiles report."""
+    """What one fetch run did, per log: the Overpass file (or the local OSM file, which needs no fetch), the
+    tiles report (or the satellite prior's reason for having none)."""
 
     logs: list[dict[str, Any]] = field(default_factory=list)
     failures: list[dict[str, str]] = field(default_factory=list)
@@ -65,7 +66,11 @@ def fetch(
                     progress=(lambda d, t, r: progress("osm", d, t, r)) if progress else None,
                 )
                 entry["osm"] = {"endpoint": config.sd.overpass, "bbox_lonlat": list(bbox), "file": path.name}
-            if config.satellite is not None:
+            elif config.sd is not None and config.sd.osm is not None:
+                entry["osm"] = {"file": config.sd.osm.name, "local": True}  # read by extract as it is
+            if config.satellite is None:
+                entry["satellite"] = {"reason": "not configured"}
+            else:
                 tile_plan = plan_tiles(
                     config.satellite, config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad, config.cache.dir
                 )
