@@ -12,9 +12,9 @@ Normalisation (``norm``): no layer uses batch statistics, so in train mode as in
 features never depend on the other frames of its batch (nor on which sources share the backbone's batch).
 ``"group"``: GroupNorm with 32 groups (per-sample statistics; for training from scratch). ``"frozen_bn"``:
 :class:`FrozenBatchNorm2d`, batch norm that always normalises with its stored running statistics and never
-updates them (MapTR's ResNets run with ``norm_eval``), affine weights still trained; torchvision's
-ImageNet ``resnet18`` state_dict loads into it name for name. Both have 2 parameters per channel, as
-``BatchNorm2d`` has.
+updates them (MapTR's ResNets run with ``norm_eval``), affine weights still trained; it keeps
+``BatchNorm2d``'s state_dict keys (running statistics included), so torchvision's ImageNet ``resnet18``
+weights map onto it as above. Both have 2 parameters per channel, as ``BatchNorm2d`` has.
 """
 
 from __future__ import annotations
