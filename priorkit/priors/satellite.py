@@ -31,7 +31,7 @@ import numpy as np
 
 from priorkit.config import EgoWindow, SatelliteConfig
 from priorkit.geometry.projection import LogCRS
-from priorkit.geometry.tiles import MAX_LAT_DEG, canvas_corners_uv, choose_zoom, tiles_in_range, unwrap_lon
+from priorkit.geometry.tiles import MAX_LAT_DEG, canvas_corners_uv, choose_zoom, choose_zooms, tiles_in_range, unwrap_lon
 from priorkit.priors.base import Absent, EncodedImage, LogContext, Pose, Prior
 from priorkit.sources.tiles import (
     MISSING,
@@ -88,7 +88,9 @@ def log_zooms(window: EgoWindow, tile_size_px: int, lon_deg: np.ndarray, lat_deg
 
     ``lon_deg``, ``lat_deg``: [F, 4] window corners (:func:`frame_corners_lonlat`).
     """
-    return sorted({frame_zoom(window, tile_size_px, row) for row in lat_deg if abs(row.mean()) < MAX_LAT_DEG - 0.01})
+    lat_mean = np.asarray(lat_deg, dtype=np.float64).reshape(-1, 4).mean(axis=1)
+    inside = lat_mean[np.abs(lat_mean) < MAX_LAT_DEG - 0.01]
+    return sorted(set(choose_zooms(inside, window.resolution_m, tile_size_px).tolist())) if inside.size else []
 
 
 class SatelliteRenderer:

@@ -583,11 +583,18 @@ class HdMap:
         x, y, yaw = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (x_m, y_m, yaw_rad))
         if self.cut_points.shape[0] == 0 or x.size == 0:
             return np.ones(x.shape[0], dtype=bool)
-        dx = self.cut_points[None, :, 0] - x[:, None]
-        dy = self.cut_points[None, :, 1] - y[:, None]
-        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        ex, ey = c * dx + s * dy, c * dy - s * dx
-        return ~((np.abs(ex) <= half_length_m) & (np.abs(ey) <= half_width_m)).any(axis=1)
+        # Candidates first (cut points within the window's circumcircle, one bulk query), then the exact
+        # test in each pose's ego frame on those pairs only.
+        tree = shapely.STRtree(shapely.points(self.cut_points))
+        radius = math.hypot(half_length_m, half_width_m)
+        pose_i, cut_j = tree.query(shapely.points(x, y), predicate="dwithin", distance=radius)
+        d = self.cut_points[cut_j] - np.column_stack([x[pose_i], y[pose_i]])
+        c, s = np.cos(yaw[pose_i]), np.sin(yaw[pose_i])
+        ex, ey = c * d[:, 0] + s * d[:, 1], c * d[:, 1] - s * d[:, 0]
+        hit = (np.abs(ex) <= half_length_m) & (np.abs(ey) <= half_width_m)
+        clear = np.ones(x.shape[0], dtype=bool)
+        clear[pose_i[hit]] = False
+        return clear
 
     def bounds_m(self) -> tuple[float, float, float, float]:
         """(min_x, min_y, max_x, max_y) of the map's coverage, log-CRS metres."""

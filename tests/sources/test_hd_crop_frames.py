@@ -35,3 +35,20 @@ def test_crop_frames_equals_crop_per_frame(perturbed, classes):
         np.testing.assert_array_equal(batch.polyline[a:e], one.parent)
         np.testing.assert_array_equal(batch.offsets[a : e + 1] - batch.offsets[a], one.offsets)
         np.testing.assert_allclose(batch.coords[batch.offsets[a] : batch.offsets[e]], one.coords, rtol=0, atol=1e-9)
+
+
+def test_windows_clear_of_cuts_equals_the_brute_force_test():
+    frames = read_av2_log(LOG)
+    hd = load_hd_map(frames)
+    assert hd.cut_points.shape[0] > 0
+    rng = np.random.default_rng(2)
+    b = hd.bounds_m()
+    n = 2000
+    x, y, yaw = rng.uniform(b[0], b[2], n), rng.uniform(b[1], b[3], n), rng.uniform(-np.pi, np.pi, n)
+    got = hd.windows_clear_of_cuts(x, y, yaw, 30.0, 15.0)
+    d = hd.cut_points[None, :, :] - np.stack([x, y], axis=1)[:, None, :]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    ex, ey = c * d[..., 0] + s * d[..., 1], c * d[..., 1] - s * d[..., 0]
+    expected = ~((np.abs(ex) <= 30.0) & (np.abs(ey) <= 15.0)).any(axis=1)
+    np.testing.assert_array_equal(got, expected)
+    assert 0 < expected.sum() < n  # both kinds of window occur
