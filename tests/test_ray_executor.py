@@ -5,12 +5,14 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import pytest
 import ray
 
 from priorkit import extract, load_config
 from priorkit.shards.manifest import load_manifest
 
 ROOT = Path(__file__).parents[1]
+pytestmark = pytest.mark.slow  # starts a local Ray cluster (7 s here, more on a busy machine)
 
 
 def test_ray_writes_the_same_shards_as_the_local_executor(tmp_path):
