@@ -117,13 +117,13 @@ err = _console(stderr=True)
 out = _console(stderr=False)
 
 VERBOSE = typer.Option(0, "--verbose", "-v", count=True, help="More log output on stderr (-vv for debug).")
-QUIET = typer.Option(False, "--quiet", "-q", help="Only errors.")
+QUIET = typer.Option(False, "--quiet", "-q", help="Only errors: no logs, progress or closing summary (a command's report, like inspect's or --json's, still prints).")
 CONFIG = typer.Argument(..., metavar="CONFIG", help="The run's TOML config (paths inside are relative to it).")
 OUT_DIR = typer.Argument(..., metavar="DIR", help="An output folder of `priorkit extract`.")
 
 
 def _json_option(what: str) -> Any:
-    return typer.Option(False, "--json", help=f"Print {what} to stdout; nothing else goes to stdout.")
+    return typer.Option(False, "--json", help=f"JSON only on stdout: {what}. Logs and errors stay on stderr.")
 
 
 def _logging(verbose: int, quiet: bool) -> None:
@@ -256,7 +256,7 @@ def extract(
                                  help="local (this machine) or ray (a Ray cluster; extra `ray`)."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS", help="Ray cluster to join (default: local or $RAY_ADDRESS)."),
     allow_missing: bool = typer.Option(False, "--allow-missing", help="Extract even where the cache lacks tiles or Overpass data (those shards are marked incomplete; a rerun after `priorkit fetch` redoes them)."),
-    as_json: bool = _json_option("the run's report as one JSON object"),
+    as_json: bool = _json_option("the run's report as one object"),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:
@@ -370,7 +370,7 @@ def _plan_rows(e: dict[str, Any]) -> list[tuple[str, str]]:
     rows: list[tuple[str, str]] = []
     rate = e.get("rate_hz")
     kind = {"log": "of the log", "lanes": "along the map's lanes"}.get(e["frame_source"], f"({e['frame_source']})")
-    rows.append(("frames", f"{_n(e['frames'])} frames {kind}" + (f" at {rate:g} Hz" if rate else "")
+    rows.append(("frames", f"{_n(e['frames'])} frames {kind}" + (f" at {rate:g} Hz" if rate else (", one per row" if e["frame_source"] == "log" else ""))
                  + f" ({e['source']}), in {_n(e['shards'])} shard(s)"))
     rows.append(("CRS", _crs_words(e["crs"])))
     if e.get("bbox_lonlat"):
@@ -433,7 +433,7 @@ def _print_key_values(title: str, rows: list[tuple[str, str]]) -> None:
 
 @app.command(cls=_Command)
 @_handles_errors
-def plan(config: Path = CONFIG, as_json: bool = _json_option("one JSON object per log (JSON lines)"),
+def plan(config: Path = CONFIG, as_json: bool = _json_option("one object per log (JSON lines)"),
          verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
     """Show what extract would do: frames, CRS, area, coverage, tiles needed and cached, requests fetch would send."""
     from priorkit.pipeline import plan as run_plan
@@ -453,7 +453,7 @@ def plan(config: Path = CONFIG, as_json: bool = _json_option("one JSON object pe
 
 @app.command(cls=_Command)
 @_handles_errors
-def inspect(out_dir: Path = OUT_DIR, as_json: bool = _json_option("the summary as one JSON object"),
+def inspect(out_dir: Path = OUT_DIR, as_json: bool = _json_option("the summary as one object"),
             verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
     """Summarise shards: frames, logs, presence per prior with absence reasons, polylines per class, window, CRS."""
     from priorkit.shards.summary import summarize
@@ -514,7 +514,7 @@ def render(out_dir: Path = OUT_DIR,
            image: Path = typer.Option(..., "--out", "-o", metavar="FILE.png", callback=_png_path, help="PNG file to write (its folder is created)."),
            log_id: Optional[str] = typer.Option(None, "--log", metavar="LOG_ID", help="The log, where the folder holds several."),
            scale: int = typer.Option(3, "--scale", min=1, max=16, metavar="N", help="Screen pixels per canvas pixel, 1 to 16."),
-           as_json: bool = _json_option("what was written as one JSON object"),
+           as_json: bool = _json_option("what was written as one object"),
            verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
     """Draw one frame: SD raster with SD polylines, HD prior and ground truth, satellite; ego at the centre, forward up."""
     import cv2
@@ -570,7 +570,7 @@ def fetch(
     refresh_missing: bool = typer.Option(
         False, "--refresh-missing", help="Ask again for tiles the server answered 404 for (the dated .404 markers)."
     ),
-    as_json: bool = _json_option("one JSON object per log (JSON lines), then one per failure"),
+    as_json: bool = _json_option("one object per log (JSON lines), then one per failure"),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:
@@ -636,7 +636,7 @@ def fetch(
 def validate(
     out_dir: Path = OUT_DIR,
     quick: bool = typer.Option(False, "--quick", help="Check presence, size and sha256 only (no decoding)."),
-    as_json: bool = _json_option("the report as one JSON object"),
+    as_json: bool = _json_option("the report as one object"),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:
@@ -647,7 +647,7 @@ def validate(
     report = validate_dir(out_dir, deep=not quick)
     if not report.shards_checked and len(report.problems) == 1 and not as_json:  # no folder, no manifest: one line
         problem = report.problems[0]
-        _fail(f"{problem.path}: {problem.message}")
+        _fail(problem.message if problem.path in problem.message else f"{problem.path}: {problem.message}")
     if as_json:
         _echo_json(report.to_json())
     else:
@@ -663,7 +663,7 @@ def validate(
 @_handles_errors
 def align(
     config: Path = CONFIG,
-    as_json: bool = _json_option("one JSON object per log (JSON lines)"),
+    as_json: bool = _json_option("one object per log (JSON lines)"),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:
@@ -699,7 +699,7 @@ def eval_(
     by_subset: bool = typer.Option(False, "--by-subset", help="Also score each presence subset (the paper's powerset table)."),
     planning: bool = typer.Option(False, "--planning", help="Planning L2 at 1/2/3 s against the shards' ego_future."),
     split: Optional[str] = typer.Option(None, "--split", metavar="SPLIT", help="Score only the frames of this split (train, val, ...)."),
-    as_json: bool = _json_option("the result as one JSON object"),
+    as_json: bool = _json_option("the result as one object"),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:

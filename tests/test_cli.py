@@ -467,3 +467,36 @@ def test_the_sd_raster_is_what_docs_schema_says(demo_out):
     assert (palette[0] == 0).all() and (palette[1:] == np.asarray(SD_PALETTE_RGB)).all()
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     assert (bgr[..., ::-1] == rgb).all() and (decode_image(EncodedImage(data, "png")) == rgb).all()
+
+
+# ------------------------------------------------------------------- found by the second new-user trial
+def test_the_manifest_file_stands_for_its_folder(demo_out, tmp_path):
+    manifest = demo_out / "_manifest.json"
+    text = runner.invoke(app, ["inspect", str(manifest)])
+    assert text.exit_code == 0 and f"{demo_out}: 160 frames" in text.stdout
+    assert runner.invoke(app, ["render", str(manifest), "--frame", "3", "--out", str(tmp_path / "f.png")]).exit_code == 0
+    valid = runner.invoke(app, ["validate", str(manifest)])
+    assert valid.exit_code == 0 and valid.stdout.startswith(f"{demo_out}: 2 shard(s)")
+    other = runner.invoke(app, ["validate", str(DEMO)])
+    assert other.exit_code == EXIT_DATA
+    assert _lines(other.stderr) == [f"error: {DEMO}: a file, not an output folder; pass the --out folder of `priorkit extract`"]
+    empty = runner.invoke(app, ["validate", str(tmp_path)])
+    (line,) = _lines(empty.stderr)
+    assert line.count(str(tmp_path / "_manifest.json")) == 1  # the path once, not twice
+
+
+def test_priorkit_torch_without_torch_says_how_to_install_it():
+    code = "import sys; sys.modules['torch'] = None\nimport priorkit.torch\n"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert 'priorkit.torch needs PyTorch' in result.stderr and 'pip install -e ".[torch]"' in result.stderr
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    reading = readme[readme.index("## Reading shards for training"):readme.index("```python", readme.index("## Reading shards"))]
+    assert '.[torch]' in reading
+
+
+def test_plan_of_a_gps_log_says_one_frame_per_row():
+    result = runner.invoke(app, ["plan", str(EXAMPLES / "gps.toml")])
+    assert result.exit_code == 0
+    assert "  frames     160 frames of the log, one per row (gps), in 1 shard(s)\n" in result.stdout
+    assert "  HD         absent: not configured\n" in result.stdout

@@ -14,13 +14,21 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from priorkit.errors import ShardError
-from priorkit.shards.manifest import load_manifest
+from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, load_manifest
 from priorkit.shards.parquet import read_parquet_shard
 from priorkit.shards.schema import PRESENCE_FIELDS, FrameRecord, table_to_records
 
 __all__ = ["summarize", "find_frame"]
 
 _SUMMARY_COLUMNS = ["log_id", "frame_source", "split", "sd_class", "hd_class", "gt_class", "present", "absent_reason"]
+
+
+def _folder(out_dir: str | Path) -> Path:
+    """The output folder, also where its manifest file was given (``inspect out/demo/_manifest.json``)."""
+    out_dir = Path(out_dir)
+    if out_dir.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) and out_dir.is_file():
+        return out_dir.parent
+    return out_dir
 
 
 def _shards(out_dir: Path) -> list[Path]:
@@ -51,9 +59,10 @@ def _class_counts(column: pa.ChunkedArray) -> dict[int, int]:
 def summarize(out_dir: str | Path) -> dict[str, Any]:
     """Frames, logs, presence per prior with absence reasons, polylines per class, window, CRS, versions.
 
-    Reads the Parquet shards listed in the manifest (only the small columns).
+    Reads the Parquet shards listed in the manifest (only the small columns). ``out_dir`` may also be its
+    manifest file.
     """
-    out_dir = Path(out_dir)
+    out_dir = _folder(out_dir)
     manifest = load_manifest(out_dir)
     shards = _shards(out_dir)
     presence: dict[str, Counter[str]] = {p: Counter() for p in PRESENCE_FIELDS}
@@ -126,7 +135,7 @@ def find_frame(out_dir: str | Path, frame_index: int, log_id: str | None = None)
     Raises:
         ShardError: no such frame, or several logs hold one and ``log_id`` was not given.
     """
-    out_dir = Path(out_dir)
+    out_dir = _folder(out_dir)
     manifest = load_manifest(out_dir)
     log_ids = sorted({e.log_id for e in manifest.shards.values()})
     if log_id is None:

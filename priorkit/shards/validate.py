@@ -240,7 +240,12 @@ def validate_dir(out_dir: str | Path, *, deep: bool = True) -> ValidationReport:
     Never raises for a problem in the folder: it is reported.
     """
     out_dir = Path(out_dir)
+    if out_dir.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) and out_dir.is_file():
+        out_dir = out_dir.parent  # the folder's manifest given for the folder
     report = ValidationReport(out_dir, deep=deep)
+    if out_dir.is_file():
+        report.add(out_dir, "missing", "a file, not an output folder; pass the --out folder of `priorkit extract`")
+        return report
     if not out_dir.is_dir():
         report.add(out_dir, "missing", "no such folder; pass the --out folder of `priorkit extract`")
         return report

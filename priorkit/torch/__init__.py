@@ -12,6 +12,14 @@ torch is imported only here (``priorkit.torch``); the rest of priorkit installs 
 
 from __future__ import annotations
 
+try:
+    import torch  # noqa: F401
+except ModuleNotFoundError as exc:  # the torch extra is not installed
+    raise ModuleNotFoundError(
+        'priorkit.torch needs PyTorch, which the plain install leaves out: pip install -e ".[torch]" in a '
+        'checkout (pip install "priorkit[torch]" from a package index)', name="torch"
+    ) from exc
+
 from priorkit.torch.dataset import ENCODERS, PriorDataset, PriorIterableDataset, SourceDropout, collate_priors
 
 __all__ = ["PriorDataset", "PriorIterableDataset", "collate_priors", "SourceDropout", "ENCODERS"]
