@@ -58,7 +58,7 @@ from priorkit.config import HdPerturbation
 from priorkit.model import MAP_CLASSES, PRIOR_ORDER, BevGrid, UMPE, UMPEConfig, alpha_schedule
 from priorkit.model.config import PRIORKIT_CANVAS
 from priorkit.model.map_head import MapElementHead, MapElementOutput, dense_proposals, map_element_loss
-from priorkit.priors.hd_vector import perturbation_rng
+from priorkit.priors.hd_vector import perturbation_offset, perturbation_rng
 
 Batch = dict[str, object]
 
@@ -252,12 +252,11 @@ def resolve_hd_perturbation(cfg: TrainConfig, shard_dir: str | Path | None) -> H
 def hd_offset(perturb: HdPerturbation, log_id: str, frame_index: int) -> tuple[np.random.Generator, np.ndarray]:
     """The shards' draw for one frame: (its generator, offset (dx m, dy m, dtheta rad)).
 
-    The same generator and the same first three standard normals, scaled by the sigmas, as
-    ``priorkit.priors.hd_vector.HdPrior.extract``; the generator then draws the polyline dropout.
+    The one definition the shards use (``priorkit.priors.hd_vector``: ``perturbation_rng`` then
+    ``perturbation_offset``); the generator then draws the polyline dropout.
     """
     rng = perturbation_rng(perturb.seed, log_id, frame_index)
-    draw = rng.standard_normal(3)
-    return rng, draw * np.array([perturb.sigma_x_m, perturb.sigma_y_m, perturb.sigma_theta_rad])
+    return rng, np.asarray(perturbation_offset(rng, perturb))
 
 
 def perturb_hd(batch: Batch, perturb: HdPerturbation | None) -> Batch:
