@@ -82,7 +82,7 @@ def test_plan_fetch_extract_with_every_prior(tmp_path, monkeypatch):
         assert refused.exit_code == 1, refused.output
         said = refused.output.replace("\n", "")
         assert f"{entry['satellite']['tiles_needed']} satellite tile(s)" in said and "priorkit fetch" in said
-        assert "Overpass" in said and not list(out.glob("*.parquet"))
+        assert "Overpass" in said and not out.exists()  # refused before writing: no folder left behind
         # --allow-missing: extract runs offline, records why priors are absent and says so at the end.
         offline = runner.invoke(app, ["extract", str(cfg), "--out", str(out), "--allow-missing"])
         assert offline.exit_code == 0, offline.output

@@ -8,6 +8,7 @@ crash loses nothing finished.
 from __future__ import annotations
 
 import logging
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -29,10 +30,10 @@ from priorkit.pipeline.outdir import (
     write_twin,
 )
 from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, result_from_row, set_local_writer
-from priorkit.shards.manifest import Manifest, ShardEntry, shard_stem
+from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_stem
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import read_osm_roads
-from priorkit.storage import OutputLock
+from priorkit.storage import LOCK_NAME, OutputLock
 
 __all__ = ["extract", "ExtractReport"]
 
@@ -121,9 +122,16 @@ def extract(
     if config.sd is not None and config.sd.osm is not None:
         # A missing or broken extract fails the run once, up front.
         read_osm_roads(config.sd.osm, config.sd.max_missing_node_fraction)
+    created = not out_dir.exists()
     ensure_out_dir(out_dir)
-    with OutputLock(out_dir, "extract"):
-        return _extract_locked(config, out_dir, overwrite, workers, executor, ray_address, progress, allow_missing)
+    try:
+        with OutputLock(out_dir, "extract"):
+            return _extract_locked(config, out_dir, overwrite, workers, executor, ray_address, progress, allow_missing)
+    except MissingFetchError:
+        # Refused before writing anything: leave no empty folder behind.
+        if created and {p.name for p in out_dir.iterdir()} <= {LOCK_NAME, MANIFEST_NAME}:
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
 
 
 def _extract_locked(
