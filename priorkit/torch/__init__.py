@@ -6,6 +6,8 @@
     dropout = SourceDropout(p=0.3, seed=0)
     for batch in loader:
         batch = dropout(batch)
+    store = PriorStore("out/demo")                 # priors by key, for samples loaded elsewhere
+    sample = store.nearest(log_id, timestamp_ns, tolerance_ns=50_000_000)
 
 torch is imported only here (``priorkit.torch``); the rest of priorkit installs and imports without it.
 """
@@ -21,5 +23,9 @@ except ModuleNotFoundError as exc:  # the torch extra is not installed
     ) from exc
 
 from priorkit.torch.dataset import ENCODERS, PriorDataset, PriorIterableDataset, SourceDropout, collate_priors
+from priorkit.torch.store import MissingSampleError, PriorStore
 
-__all__ = ["PriorDataset", "PriorIterableDataset", "collate_priors", "SourceDropout", "ENCODERS"]
+__all__ = [
+    "PriorDataset", "PriorIterableDataset", "PriorStore", "MissingSampleError", "collate_priors", "SourceDropout",
+    "ENCODERS",
+]

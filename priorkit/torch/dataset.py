@@ -198,6 +198,9 @@ class PriorDataset(Dataset):
         SchemaError: a shard of another major schema version, or shards of different windows.
     """
 
+    #: Parquet files kept open per process (least recently used closed first); PriorStore sets its own.
+    _max_open_files: int = 16
+
     def __init__(
         self,
         root_or_manifest: str | Path,
@@ -392,7 +395,7 @@ class PriorDataset(Dataset):
         if pf is None:
             pf = pq.ParquetFile(shard.path, page_checksum_verification=True)
             local.files[shard.path] = pf
-            while len(local.files) > 16:
+            while len(local.files) > self._max_open_files:
                 local.files.popitem(last=False)
         else:
             local.files.move_to_end(shard.path)
