@@ -53,14 +53,14 @@ def _tidy_params(params: Iterable[Any]) -> None:
             p.metavar = ""
 
 
-class _Command(TyperCommand):
-    """A priorkit command: escaped help, honest metavars, ``CONFIG`` rather than ``{config}`` in usage."""
+class _TidyHelp:
+    """Escaped help (rich markup shown as written) and no metavar on ``--help``, for commands and groups."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         if self.help:
             self.help = escape(self.help)
-        if self.short_help:
+        if getattr(self, "short_help", None):
             self.short_help = escape(self.short_help)
         _tidy_params(self.params)
 
@@ -69,6 +69,10 @@ class _Command(TyperCommand):
         if option is not None:
             option.metavar = ""
         return option
+
+
+class _Command(_TidyHelp, TyperCommand):
+    """A priorkit command: escaped help, honest metavars, ``CONFIG`` rather than ``{config}`` in usage."""
 
     def collect_usage_pieces(self, ctx: Any) -> list[str]:
         pieces = [self.options_metavar] if self.options_metavar else []
@@ -79,20 +83,8 @@ class _Command(TyperCommand):
         return pieces
 
 
-class _Group(TyperGroup):
+class _Group(_TidyHelp, TyperGroup):
     """The ``priorkit`` group: escaped help, no metavar on ``--help`` / ``--version``."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        if self.help:
-            self.help = escape(self.help)
-        _tidy_params(self.params)
-
-    def get_help_option(self, ctx: Any) -> Any:
-        option = super().get_help_option(ctx)
-        if option is not None:
-            option.metavar = ""
-        return option
 
 
 app = typer.Typer(
