@@ -258,18 +258,13 @@ def _entry_from_file(path: Path, fmt: str, config_hash: str, log_id: str, shard_
 
     from priorkit.shards.schema import PRESENCE_FIELDS
 
+    from priorkit.shards.mcap import read_mcap_shard
+    from priorkit.shards.parquet import read_parquet_shard
+
     try:
         if fmt == "parquet":
-            import pyarrow.parquet as pq
-
-            from priorkit.shards.schema import read_metadata
-
-            pf = pq.ParquetFile(path, page_checksum_verification=True)
-            md = read_metadata(pf.schema_arrow, str(path))
-            table = pf.read(columns=["log_id", "frame_index", "present", "absent_reason"])
+            table, md = read_parquet_shard(path, columns=["log_id", "frame_index", "present", "absent_reason"])
         else:
-            from priorkit.shards.mcap import read_mcap_shard
-
             table, md = read_mcap_shard(path)
     except Exception:  # not whole, not ours: the run rewrites it
         return None

@@ -42,14 +42,14 @@ def write_parquet_shard(table: pa.Table, path: Path, row_group_frames: int = ROW
 
 
 def read_parquet_shard(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
-    """Read a shard and its version-checked priorkit metadata.
+    """Read a shard and its version-checked priorkit metadata, checking every page's CRC as it decodes.
 
     Raises:
-        ShardError: the file is missing, truncated or not Parquet.
+        ShardError: the file is missing, truncated, not Parquet, or a page fails its checksum.
         SchemaError: it is not a priorkit shard or has another major schema version.
     """
     try:
-        pf = pq.ParquetFile(path)
+        pf = pq.ParquetFile(path, page_checksum_verification=True)
         md = read_metadata(pf.schema_arrow, str(path))
         table = pf.read(columns=columns)
     except (pa.ArrowInvalid, OSError) as exc:

@@ -126,7 +126,6 @@ class IndexedPolylines:
     tree: shapely.STRtree
     seg_class: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int8))
     seg_ring_start: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
-    _last: list = dataclasses.field(default_factory=lambda: [None], repr=False, compare=False)
 
     @classmethod
     def build(cls, coords: np.ndarray, offsets: np.ndarray, classes: np.ndarray, closed: np.ndarray) -> "IndexedPolylines":
@@ -195,16 +194,10 @@ class IndexedPolylines:
         this rigid motion (``p' = R(dtheta) p + (dx, dy)``) before clipping. A closed ring whose start
         lies inside the box comes out as one piece, not two. Pieces' ``parent`` index this set.
 
-        The last full crop is remembered, so the HD prior and the ground truth of one frame (same pose,
-        unperturbed) share one clip.
+        One frame at a time: the priors crop a shard's frames at once with :meth:`crop_frames`, which
+        equals this frame by frame (a test pins it).
         """
-        key = (float(x_m), float(y_m), float(yaw_rad), float(half_x_m), float(half_y_m), offset)
-        last = self._last[0]  # one (key, pieces) tuple, swapped atomically: safe with threads too
-        if last is not None and last[0] == key:
-            pieces = last[1]
-        else:
-            pieces = self._crop(x_m, y_m, yaw_rad, half_x_m, half_y_m, offset)
-            self._last[0] = (key, pieces)
+        pieces = self._crop(x_m, y_m, yaw_rad, half_x_m, half_y_m, offset)
         if classes is None or pieces.count == 0:
             return pieces
         table = np.zeros(256, dtype=bool)

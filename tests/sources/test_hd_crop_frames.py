@@ -28,7 +28,6 @@ def test_crop_frames_equals_crop_per_frame(perturbed, classes):
     batch = hd.elements.crop_frames(x, y, yaw, 30.0, 15.0, classes=classes, offsets=offsets)
     assert batch.frame_offsets.shape == (n + 1,) and batch.count > 0
     for f in range(n):
-        hd.elements._last[0] = None
         one = hd.elements.crop(x[f], y[f], yaw[f], 30.0, 15.0, classes=classes,
                                offset=None if offsets is None else tuple(map(float, offsets[f])))
         a, e = batch.frame_offsets[f], batch.frame_offsets[f + 1]
