@@ -361,6 +361,34 @@ class CacheConfig:
 
 
 @dataclass(frozen=True)
+class EgoConfig:
+    """``[ego]``: the ego state written with every frame of a recorded log (``priorkit.geometry.ego_state``).
+
+    ``future_horizon_s`` / ``future_rate_hz``: the future waypoints (6 at 2 Hz over 3 s, VAD's / nuScenes'
+    convention); ``command_threshold_m``: the lateral offset of the last valid waypoint that makes a turn
+    command (VAD: 2 m); ``difference_step_s``: the finite-difference step of velocity, acceleration and yaw
+    rate (at least the log's median pose spacing is used).
+    """
+
+    future_horizon_s: float = 3.0
+    future_rate_hz: float = 2.0
+    command_threshold_m: float = 2.0
+    difference_step_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("future_horizon_s", "future_rate_hz", "command_threshold_m", "difference_step_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"[ego] {name} must be a number > 0, got {value!r}")
+        k = self.future_horizon_s * self.future_rate_hz
+        if abs(k - round(k)) > 1e-6:
+            raise ConfigError(
+                f"[ego] future_horizon_s * future_rate_hz must be a whole number of waypoints, got "
+                f"{self.future_horizon_s} s x {self.future_rate_hz} Hz = {k:g}"
+            )
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """One run: every section of the TOML file. ``path`` is the file it came from (None if built in code)."""
 
@@ -371,6 +399,7 @@ class RunConfig:
     satellite: SatelliteConfig | None = None
     output: OutputConfig = OutputConfig()
     cache: CacheConfig = CacheConfig()
+    ego: EgoConfig = EgoConfig()
     path: Path | None = None
 
     def replace(self, **changes: Any) -> "RunConfig":
@@ -395,6 +424,8 @@ class RunConfig:
             if isinstance(payload.get(section), dict):
                 for key in keys:
                     payload[section].pop(key, None)
+        if self.ego != EgoConfig():  # the defaults hash as before [ego] existed
+            payload["ego"] = _canonical(self.ego, base)
         # Which files a run writes (Parquet, MCAP) is not what the priors are: a run may add a format.
         payload["output"].pop("format", None)
         sat = payload.get("satellite")
@@ -449,6 +480,7 @@ _SECTIONS: dict[str, type] = {
     "satellite": SatelliteConfig,
     "output": OutputConfig,
     "cache": CacheConfig,
+    "ego": EgoConfig,
 }
 
 

@@ -45,6 +45,7 @@ def _metadata(path: Path) -> dict:
     md = json.loads(pq.read_schema(path).metadata[b"priorkit"])
     for key in ("config_hash", "priorkit_version"):
         md.pop(key)
+    md["schema"].pop("version")  # v1.0 then, v1.1 (new columns only) now: the columns are compared above
     return md
 
 
@@ -68,7 +69,8 @@ def test_shards_keep_their_bytes(tiles: Path, name: str, max_len: str | None) ->
     for old_path in golden:
         new_path = out / old_path.name[len(name) + 1 :]
         old, new = pq.read_table(old_path), pq.read_table(new_path)
-        assert old.schema.names == new.schema.names and old.num_rows == new.num_rows
+        # Schema v1.1 only adds columns (sample_token, the ego state) after round 1's.
+        assert new.schema.names[: len(old.schema.names)] == old.schema.names and old.num_rows == new.num_rows
         # Every prior is present somewhere in the golden shards, so the comparison means something.
         present = old.column("present").to_pylist()
         assert all(any(p[k] for p in present) for k in ("hd", "sd", "satellite", "sd_raster", "gt"))

@@ -64,7 +64,7 @@ def test_demo_log_end_to_end(tmp_path):
         assert len(r["sd_points"][0]) == 22
     # Metadata: schema, window, CRS, classes, sources with attribution, config hash.
     md = read_metadata(pq.ParquetFile(tmp_path / sorted(manifest.shards)[0]).schema_arrow, "shard")
-    assert md["schema"]["version"] == "1.0"
+    assert md["schema"]["version"] == "1.1"
     assert md["window"]["height_px"] == 200 and md["window"]["width_px"] == 100
     assert md["crs"]["name"] == "av2:PIT" and md["crs"]["crs"] == "EPSG:32617"
     assert md["sd_classes"]["names"][0] == "highway" and len(md["sd_classes"]["palette_rgb"]) == 8

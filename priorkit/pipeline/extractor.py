@@ -17,13 +17,17 @@ import numpy as np
 import priorkit
 from priorkit.config import RunConfig
 from priorkit.errors import PriorkitError, ShardError
+from priorkit.geometry.ego_state import COMMANDS, EgoFrame, ego_frames, ego_state
 from priorkit.priors import PRIORS
 from priorkit.priors.base import NOT_CONFIGURED, Absent, LogContext, Prior, VectorPrior
 from priorkit.shards.schema import FrameRecord, shard_metadata
 from priorkit.sources.av2 import AV2_ATTRIBUTION
 from priorkit.sources.logs import LogFrames
 
-__all__ = ["LogExtractor"]
+__all__ = ["LogExtractor", "NO_TRACK_REASON"]
+
+#: Why frames without a recorded drive (the ``lanes`` source) have no ego state.
+NO_TRACK_REASON = "the frames are sampled along the map (frame_source lanes), not a recorded drive: no ego state"
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +76,7 @@ class LogExtractor:
                     sources[prior_cls.name] = described
             elif prior_cls.described_by is None:
                 sources[prior_cls.name] = {"kind": "absent", "reason": NOT_CONFIGURED}
-        return shard_metadata(
+        md = shard_metadata(
             window_json=config.window.to_json(),
             crs_json=frames.crs.to_json(),
             sources=sources,
@@ -80,6 +84,30 @@ class LogExtractor:
             log_id=frames.log_id,
             priorkit_version=priorkit.__version__,
         )
+        ego = config.ego
+        md["ego_state"] = {
+            "future_horizon_s": ego.future_horizon_s,
+            "future_rate_hz": ego.future_rate_hz,
+            "command_threshold_m": ego.command_threshold_m,
+            "difference_step_s": ego.difference_step_s,
+            "commands": list(COMMANDS),
+            "poses": None if frames.track is None else len(frames.track),
+            "absent_reason": NO_TRACK_REASON if frames.track is None else None,
+        }
+        return md
+
+    def ego(self, positions: np.ndarray) -> list[EgoFrame | Absent]:
+        """The ego state of the frames at ``positions`` [F], from the log's full-rate poses
+        (:mod:`priorkit.geometry.ego_state`); Absent for frames without a recorded drive."""
+        f, cfg = self.frames, self.config.ego
+        if f.track is None:
+            return [Absent(NO_TRACK_REASON)] * len(positions)
+        state = ego_state(
+            f.track, f.timestamp_ns[positions], f.x_m[positions], f.y_m[positions], f.yaw_rad[positions],
+            horizon_s=cfg.future_horizon_s, rate_hz=cfg.future_rate_hz,
+            command_threshold_m=cfg.command_threshold_m, difference_step_s=cfg.difference_step_s,
+        )
+        return list(ego_frames(state))
 
     def values(self, positions: np.ndarray) -> dict[str, list[Any]]:
         """Every prior's values of the frames at ``positions`` [F]: ``{name: [value or Absent] * F}``.
@@ -114,6 +142,8 @@ class LogExtractor:
         positions = np.asarray(positions, dtype=np.int64)
         values = self.values(positions)
         hd, sd, sat, raster, gt = (values[k] for k in ("hd", "sd", "satellite", "sd_raster", "gt"))
+        ego = self.ego(positions)
+        tokens = f.sample_token
         out = []
         for k, i in enumerate(positions.tolist()):
             out.append(
@@ -134,6 +164,8 @@ class LogExtractor:
                     sd_raster=raster[k],
                     gt=gt[k],
                     hd_offset=hd[k].offset if isinstance(hd[k], VectorPrior) else None,
+                    sample_token=None if tokens is None else tokens[i],
+                    ego=ego[k],
                 )
             )
         return out

@@ -97,8 +97,25 @@ FRAME_JSON_SCHEMA: dict[str, Any] = {
         "hd_class": {"type": "array", "items": {"type": "integer"}},
         "sd_class": {"type": "array", "items": {"type": "integer"}},
         "gt_class": {"type": "array", "items": {"type": "integer"}},
+        "sample_token": {"type": ["string", "null"], "description": "schema v1.1: nuScenes key-frame sample token"},
+        "ego_future": {
+            "type": ["array", "null"],
+            "items": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2},
+            "description": "schema v1.1: future waypoints [x, y], metres, ego frame (x forward, y left)",
+        },
+        "ego_future_valid": {"type": ["array", "null"], "items": {"type": "boolean"}},
+        "ego_velocity": {"type": ["array", "null"], "items": {"type": "number"}, "description": "m/s, ego frame"},
+        "ego_acceleration": {"type": ["array", "null"], "items": {"type": "number"}, "description": "m/s^2, ego frame"},
+        "ego_yaw_rate": {"type": ["number", "null"], "description": "rad/s"},
+        "command": {"type": ["string", "null"], "description": "turn_left / turn_right / go_straight"},
+        "ego_absent_reason": {"type": ["string", "null"]},
     },
 }
+#: The schema v1.1 columns carried as they are (Arrow -> JSON -> Arrow) in the ``/priorkit/frame`` messages.
+_V11_COLUMNS = (
+    "sample_token", "ego_future", "ego_future_valid", "ego_velocity", "ego_acceleration", "ego_yaw_rate", "command",
+    "ego_absent_reason",
+)
 
 
 def _foxglove() -> dict[str, Any]:
@@ -365,6 +382,7 @@ def write_mcap_shard(
     cls = {k: _list_column(table, f"{k}_class", None) for k in ("hd", "sd", "gt")}
     gt_rows, gt_elems, gt_verts = _gt_column(table)
     images = {k: table.column(k).to_pylist() for k in _IMAGE_TOPICS}
+    extra = {k: table.column(k).to_pylist() for k in _V11_COLUMNS if k in table.column_names}
     ts = scalars["timestamp_ns"]
     groups = [(s, min(s + row_group_frames, n)) for s in range(0, n, row_group_frames)]
     layout = {
@@ -416,6 +434,7 @@ def write_mcap_shard(
                         sd_class=cls["sd"].values[cls["sd"].offsets[r] : cls["sd"].offsets[r + 1]].tolist(),
                         gt_class=cls["gt"].values[cls["gt"].offsets[r] : cls["gt"].offsets[r + 1]].tolist(),
                     )
+                    frame.update({k: v[r] for k, v in extra.items()})
                     put(FRAME_TOPIC, json.dumps(frame, separators=(",", ":")).encode())
                     put("/tf", build.tf(stamp, scalars["ego_x"][r], scalars["ego_y"][r], scalars["yaw"][r]))
                     put("/gps", build.gps(stamp, scalars["lat"][r], scalars["lon"][r]))
@@ -581,7 +600,7 @@ def _rebuild(path: Path, reader: Any, layout: McapLayout, start: int, end: int, 
             f"{where}: frame rows {missing[:5]} have no {FRAME_TOPIC} message; the file is truncated or "
             f"corrupt: re-extract it"
         )
-    schema = arrow_schema(p, layout.metadata)
+    schema = arrow_schema(p, layout.metadata, version=str(layout.metadata["schema"]["version"]))
     return _table_from(schema, frames, lines, images, p, where)  # type: ignore[arg-type]
 
 
@@ -631,6 +650,9 @@ def _table_from(
     columns["hd_offset"] = pa.array([f["hd_offset"] for f in frames], type=schema.field("hd_offset").type)
     for kind in _IMAGE_TOPICS:
         columns[kind] = pa.array(images[kind], type=pa.binary())
+    for name in _V11_COLUMNS:
+        if name in schema.names:
+            columns[name] = pa.array([f.get(name) for f in frames], type=schema.field(name).type)
     for name in ("present", "absent_reason"):
         columns[name] = pa.array(
             [{k: f[name].get(k) for k in PRESENCE_FIELDS} for f in frames], type=schema.field(name).type

@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 
 from priorkit.errors import SchemaError
+from priorkit.geometry.ego_state import EgoFrame
 from priorkit.priors.base import PRIOR_NAMES, Absent, ElementSet, EncodedImage, VectorPrior
 from priorkit.schemas import frame_schema_definition
 
@@ -35,10 +36,19 @@ __all__ = [
     "read_metadata",
     "check_version",
     "schema_markdown",
+    "EGO_COLUMNS",
+    "NO_EGO_IN_V1_0",
+    "columns_of_version",
 ]
 
 SCHEMA_VERSION: str = frame_schema_definition()["version"]
 METADATA_KEY = b"priorkit"
+#: The ego-state columns of schema v1.1 (null together, with ``ego_absent_reason``, where a frame has none).
+EGO_COLUMNS: tuple[str, ...] = (
+    "ego_future", "ego_future_valid", "ego_velocity", "ego_acceleration", "ego_yaw_rate", "command",
+)
+#: The reason a reader gives for the ego state of a shard written before v1.1.
+NO_EGO_IN_V1_0 = "the shard was written with frame schema v1.0, which has no ego state; re-extract it"
 #: The presence / absent_reason struct fields: the four priors in the paper's order, then the ground truth.
 PRESENCE_FIELDS: tuple[str, ...] = PRIOR_NAMES + ("gt",)
 
@@ -105,12 +115,31 @@ def parse_type(text: str, symbols: dict[str, int]) -> pa.DataType:
     raise SchemaError(f"unknown type constructor {kind!r} in the frame schema definition")
 
 
-def arrow_schema(points_per_polyline: int, metadata: dict[str, Any] | None = None) -> pa.Schema:
-    """Schema v1 as a ``pyarrow.Schema`` for P = ``points_per_polyline``, with optional priorkit metadata."""
-    definition = frame_schema_definition()
+def _minor(version: str) -> tuple[int, int]:
+    m = re.fullmatch(r"(\d+)\.(\d+)", version)
+    if not m:
+        raise SchemaError(f"schema version {version!r} is not major.minor")
+    return int(m.group(1)), int(m.group(2))
+
+
+def columns_of_version(version: str | None = None) -> list[dict[str, Any]]:
+    """The column definitions of schema ``version`` (default: this one): those whose ``since`` (1.0 when
+    not given) is not newer. A newer minor than this priorkit knows gets every column it knows."""
+    columns = frame_schema_definition()["columns"]
+    if version is None:
+        return list(columns)
+    want = _minor(version)
+    return [c for c in columns if _minor(c.get("since", "1.0")) <= want]
+
+
+def arrow_schema(
+    points_per_polyline: int, metadata: dict[str, Any] | None = None, version: str | None = None
+) -> pa.Schema:
+    """The frame schema as a ``pyarrow.Schema`` for P = ``points_per_polyline``, with optional priorkit
+    metadata; ``version`` "1.0" gives the columns of that version (default: the current one)."""
     symbols = {"P": points_per_polyline}
     fields = [
-        pa.field(c["name"], parse_type(c["type"], symbols), nullable=c["nullable"]) for c in definition["columns"]
+        pa.field(c["name"], parse_type(c["type"], symbols), nullable=c["nullable"]) for c in columns_of_version(version)
     ]
     md = {METADATA_KEY: json.dumps(metadata, sort_keys=True).encode()} if metadata is not None else None
     return pa.schema(fields, metadata=md)
@@ -140,6 +169,8 @@ class FrameRecord:
     sd_raster: EncodedImage | Absent
     gt: ElementSet | Absent
     hd_offset: tuple[float, float, float] | None = None
+    sample_token: str | None = None
+    ego: EgoFrame | Absent = Absent("no ego state was computed for this frame")
 
     def presence(self) -> dict[str, bool]:
         """``{prior: present}`` for hd, sd, satellite, sd_raster, gt."""
@@ -192,7 +223,7 @@ def _gt_column(values: Sequence[ElementSet | Absent]) -> tuple[pa.Array, pa.Arra
 
 
 def records_to_table(records: Sequence[FrameRecord], schema: pa.Schema) -> pa.Table:
-    """Build the Arrow table of schema v1 for frames (one row each), vectorised per column."""
+    """Build the Arrow table of ``schema`` (v1.0 or v1.1: its columns decide) for frames, vectorised per column."""
     p = schema.field("sd_points").type.value_type.list_size // 2
     hd_points, hd_class = _polyline_column([r.hd for r in records], p)
     sd_points, sd_class = _polyline_column([r.sd for r in records], p)
@@ -230,8 +261,57 @@ def records_to_table(records: Sequence[FrameRecord], schema: pa.Schema) -> pa.Ta
         ),
         "present": pa.array(presence, type=schema.field("present").type),
         "absent_reason": pa.array(reasons, type=schema.field("absent_reason").type),
+        "sample_token": pa.array([r.sample_token for r in records], pa.string()),
+        **_ego_columns([r.ego for r in records]),
     }
     return pa.Table.from_arrays([columns[f.name].cast(f.type) for f in schema], schema=schema)
+
+
+def _ego_columns(values: Sequence[EgoFrame | Absent]) -> dict[str, pa.Array]:
+    """The v1.1 ego-state columns of frames (null where Absent, its reason in ``ego_absent_reason``)."""
+    has = np.array([isinstance(v, EgoFrame) for v in values], bool)
+    mask = pa.array(~has)
+    ego = [v for v in values if isinstance(v, EgoFrame)]
+    counts = np.array([v.future_m.shape[0] if isinstance(v, EgoFrame) else 0 for v in values], np.int32)
+    offsets = pa.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32))
+    fut = np.concatenate([v.future_m.reshape(-1) for v in ego]).astype(np.float32) if ego else np.zeros(0, np.float32)
+    val = np.concatenate([np.asarray(v.future_valid, bool) for v in ego]) if ego else np.zeros(0, bool)
+
+    def pairs(name: str) -> pa.Array:
+        flat = np.zeros((len(values), 2), np.float32)
+        for i, v in enumerate(values):
+            if isinstance(v, EgoFrame):
+                flat[i] = getattr(v, name)
+        return pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1)), 2, mask=mask)
+
+    return {
+        "ego_future": pa.ListArray.from_arrays(offsets, pa.FixedSizeListArray.from_arrays(pa.array(fut), 2), mask=mask),
+        "ego_future_valid": pa.ListArray.from_arrays(offsets, pa.array(val, pa.bool_()), mask=mask),
+        "ego_velocity": pairs("velocity_mps"),
+        "ego_acceleration": pairs("acceleration_mps2"),
+        "ego_yaw_rate": pa.array(
+            [v.yaw_rate_radps if isinstance(v, EgoFrame) else None for v in values], pa.float32()
+        ),
+        "command": pa.array([v.command if isinstance(v, EgoFrame) else None for v in values], pa.string()),
+        "ego_absent_reason": pa.array([v.reason if isinstance(v, Absent) else None for v in values], pa.string()),
+    }
+
+
+def _ego_from(row: dict[str, Any]) -> EgoFrame | Absent:
+    """A row's ego state (v1.0 rows have none)."""
+    if "ego_future" not in row:
+        return Absent(NO_EGO_IN_V1_0)
+    if row["ego_future"] is None:
+        return Absent(row.get("ego_absent_reason") or "")
+    fut = row["ego_future"]
+    return EgoFrame(
+        future_m=np.asarray(fut, np.float32).reshape(-1, 2),
+        future_valid=np.asarray(row["ego_future_valid"], bool),
+        velocity_mps=tuple(row["ego_velocity"]),
+        acceleration_mps2=tuple(row["ego_acceleration"]),
+        yaw_rate_radps=row["ego_yaw_rate"],
+        command=row["command"],
+    )
 
 
 def _vector_from(points: list, classes: list, p: int) -> VectorPrior:
@@ -289,6 +369,8 @@ def table_to_records(table: pa.Table, image_encoding: str | None = None) -> list
                 sd_raster=pick("sd_raster", EncodedImage(row["sd_raster"] or b"", "png")),
                 gt=gt,
                 hd_offset=None if off is None else (off["x_m"], off["y_m"], off["theta_rad"]),
+                sample_token=row.get("sample_token"),
+                ego=_ego_from(row),
             )
         )
     return out
@@ -372,17 +454,21 @@ def schema_markdown() -> str:
         "",
         *[f"- `{k}`: {v}" for k, v in d.get("symbols", {}).items()],
         "",
-        "| column | type | nullable | units | meaning |",
-        "|---|---|---|---|---|",
+        "| column | type | nullable | units | since | meaning |",
+        "|---|---|---|---|---|---|",
     ]
     for c in d["columns"]:
         lines.append(
-            f"| `{c['name']}` | `{c['type']}` | {'yes' if c['nullable'] else 'no'} | {c['units']} | {c['meaning']} |"
+            f"| `{c['name']}` | `{c['type']}` | {'yes' if c['nullable'] else 'no'} | {c['units']} | "
+            f"{c.get('since', '1.0')} | {c['meaning']} |"
         )
     lines += [
         "",
         "Versioning: a new column is a minor version (readers accept newer minors); anything else is a major",
-        "version, which readers refuse with an error naming the file.",
+        "version, which readers refuse with an error naming the file. `since`: the version that added the",
+        "column. Readers accept v1.0 shards (no `sample_token`, no ego state: a Dataset item reports the ego",
+        "state absent with that reason); `priorkit validate` checks each shard against the columns of the",
+        "version it declares. The ego state is defined in `docs/ego_state.md`.",
         "",
     ]
     return "\n".join(lines)

@@ -24,7 +24,7 @@ from priorkit.errors import PriorkitError, SchemaError
 from priorkit.shards.files import sha256_of_file
 from priorkit.storage import LOCK_NAME
 from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, Manifest, ShardEntry, load_manifest, manifest_path
-from priorkit.shards.schema import arrow_schema, check_version, read_metadata
+from priorkit.shards.schema import SCHEMA_VERSION, arrow_schema, check_version, read_metadata
 
 __all__ = ["Problem", "ValidationReport", "validate_dir", "PROBLEM_KINDS"]
 
@@ -105,6 +105,27 @@ def _rewrite_hint(out_dir: Path) -> str:
     return f"delete it and rerun `priorkit extract CONFIG --out {out_dir}` to rewrite it"
 
 
+def _ego_problems(table: pa.Table) -> list[str]:
+    """v1.1's ego columns: null together, one validity flag per waypoint, a known command, a reason when null."""
+    from priorkit.geometry.ego_state import COMMANDS
+    from priorkit.shards.schema import EGO_COLUMNS
+
+    nulls = {c: table.column(c).is_null().to_numpy(zero_copy_only=False) for c in EGO_COLUMNS}
+    first = nulls["ego_future"]
+    out = [f"column {c!r} is null in other rows than ego_future" for c, n in nulls.items() if not (n == first).all()]
+    fut = table.column("ego_future").combine_chunks().value_lengths().fill_null(0)
+    val = table.column("ego_future_valid").combine_chunks().value_lengths().fill_null(0)
+    if not fut.equals(val):
+        out.append("ego_future and ego_future_valid differ in length")
+    commands = set(table.column("command").drop_null().to_pylist())
+    if commands - set(COMMANDS):
+        out.append(f"command has values {sorted(commands - set(COMMANDS))} outside {list(COMMANDS)}")
+    reasons = table.column("ego_absent_reason").is_null().to_numpy(zero_copy_only=False)
+    if (first & reasons).any():
+        out.append("a row has no ego state and no ego_absent_reason")
+    return out
+
+
 def _check_table(report: ValidationReport, path: Path, entry: ShardEntry, table: pa.Table, md: dict[str, Any]) -> None:
     """Schema columns, log, frame count and frame range of a decoded shard."""
     out_dir = path.parent
@@ -113,15 +134,18 @@ def _check_table(report: ValidationReport, path: Path, entry: ShardEntry, table:
     except (KeyError, TypeError, ValueError):
         report.add(path, "schema", f"its priorkit metadata has no window.points_per_polyline; {_rewrite_hint(out_dir)}")
         return
-    expected = arrow_schema(p)
+    version = str(md.get("schema", {}).get("version", SCHEMA_VERSION))
+    expected = arrow_schema(p, version=version)  # the columns of the version the shard declares (v1.0, v1.1, ...)
     bad = []
     for f in expected:
         if f.name not in table.schema.names:
             bad.append(f"column {f.name!r} is missing")
         elif not table.schema.field(f.name).type.equals(f.type):
             bad.append(f"column {f.name!r} is {table.schema.field(f.name).type}, not {f.type}")
+    if not bad and "ego_future" in table.schema.names:
+        bad += _ego_problems(table)
     if bad:
-        report.add(path, "schema", f"not schema v1 ({'; '.join(bad)}); {_rewrite_hint(out_dir)}")
+        report.add(path, "schema", f"not schema v{version} ({'; '.join(bad)}); {_rewrite_hint(out_dir)}")
         return
     if md.get("log_id") != entry.log_id:
         report.add(

@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.ipc as ipc
 
 from priorkit.errors import LogError
+from priorkit.geometry.ego_state import PoseTrack
 from priorkit.geometry.projection import AV2_CITY_ORIGINS, av2_city_crs
 from priorkit.geometry.se2 import yaw_from_quaternion_wxyz
 from priorkit.sources.logs import LogFrames, check_finite, select_frames, split_from_path
@@ -142,4 +143,8 @@ def read_av2_log(log_dir: str | Path, rate_hz: float | None = 10.0, city: str | 
         split=np.array([split] * frame_index.size, dtype=object),
         frame_source="log",
         map_path=av2_map_path(log_dir),
+        track=PoseTrack(
+            ts, cols["tx_m"][order].astype(np.float64), cols["ty_m"][order].astype(np.float64),
+            yaw_from_quaternion_wxyz(cols["qw"][order], cols["qx"][order], cols["qy"][order], cols["qz"][order]),
+        ),
     )

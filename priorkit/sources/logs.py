@@ -27,6 +27,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from priorkit.errors import LogError
+from priorkit.geometry.ego_state import PoseTrack
 from priorkit.geometry.projection import LogCRS, transverse_mercator_crs
 from priorkit.geometry.pose import Pose
 from priorkit.sources.pose_checks import (
@@ -49,7 +50,9 @@ class LogFrames:
     Arrays are [F]: ``frame_index`` int64, ``timestamp_ns`` int64 (frame time), ``x_m``, ``y_m`` (log CRS
     metres), ``yaw_rad`` (CCW from the CRS's +x), ``lon_deg``, ``lat_deg`` (WGS84). ``split``: [F] object
     array of "train" / "val" / "test" / None. ``frame_source``: "log" or "lanes". ``map_path``: the log's
-    HD map file where the dataset has one.
+    HD map file where the dataset has one. ``track``: the log's full-rate poses (every pose, not only the
+    frames'), from which the ego state is computed; None where the frames are not a recorded drive
+    (lanes). ``sample_token``: [F] object array of nuScenes key-frame sample tokens (None elsewhere).
     """
 
     log_id: str
@@ -65,6 +68,8 @@ class LogFrames:
     split: np.ndarray
     frame_source: str = "log"
     map_path: Path | None = None
+    track: PoseTrack | None = None
+    sample_token: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.frame_index.shape[0])
@@ -93,6 +98,8 @@ class LogFrames:
             crs=self.crs,
             frame_source=self.frame_source,
             map_path=self.map_path,
+            track=self.track,
+            sample_token=None if self.sample_token is None else self.sample_token[positions],
             **arrays,
         )
 
@@ -267,8 +274,9 @@ def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
     check_heading(heading, lat, lon, str(path))
     crs = transverse_mercator_crs(float(lat[0]), float(lon[0]), name="tmerc@first-fix")
     frame_index, frame_t, pick = select_frames(ts, rate_hz)
-    x, y = crs.to_metric(lon[pick], lat[pick])
-    yaw = crs.heading_to_yaw(heading[pick], lon[pick], lat[pick])
+    x_all, y_all = crs.to_metric(lon, lat)
+    yaw_all = crs.heading_to_yaw(heading, lon, lat)
+    x, y, yaw = np.asarray(x_all)[pick], np.asarray(y_all)[pick], np.asarray(yaw_all)[pick]
     split = split_from_path(path)
     return LogFrames(
         log_id=path.stem,
@@ -282,4 +290,5 @@ def read_gps_log(path: str | Path, rate_hz: float | None = None) -> LogFrames:
         lon_deg=lon[pick],
         lat_deg=lat[pick],
         split=np.array([split] * frame_index.size, dtype=object),
+        track=PoseTrack(ts, np.asarray(x_all, np.float64), np.asarray(y_all, np.float64), np.asarray(yaw_all, np.float64)),
     )

@@ -32,6 +32,7 @@ import numpy as np
 import shapely
 
 from priorkit.errors import ConfigError, LogError, MapError
+from priorkit.geometry.ego_state import PoseTrack
 from priorkit.geometry.projection import NUSCENES_ORIGINS, LogCRS, nuscenes_location_crs
 from priorkit.geometry.se2 import yaw_from_quaternion_wxyz
 from priorkit.sources.hd_map import HdMap, rings_of
@@ -208,6 +209,18 @@ def read_nuscenes_scenes(
             max_rate_hz=KEYFRAME_RATE_HZ * _KEYFRAME_RATE_SLACK, min_rate_hz=KEYFRAME_RATE_HZ / _KEYFRAME_RATE_SLACK,
             frame_rate_hz=rate_hz,
         )
+        # the full-rate track: every LIDAR_TOP sample_data of the scene (key frames and sweeps)
+        all_sd = sorted((sd for s in chain for sd in sweeps_by_sample.get(s, [])), key=lambda r: int(r["timestamp"]))
+        sd_ts = np.array([int(r["timestamp"]) * 1000 for r in all_sd], dtype=np.int64)
+        xyz_all, q_all = _ego_poses(all_sd, poses, where)
+        keep = dedupe_timestamps(
+            sd_ts, np.hstack([xyz_all, q_all]), _POSE_NAMES, f"{where}, sample_data.json",
+            lambda i: f"sample_data {all_sd[i].get('token')}",
+        )
+        track = PoseTrack(
+            sd_ts[keep], xyz_all[keep, 0].copy(), xyz_all[keep, 1].copy(),
+            yaw_from_quaternion_wxyz(q_all[keep, 0], q_all[keep, 1], q_all[keep, 2], q_all[keep, 3]),
+        )
         if rate_hz is None:
             sds = []
             for s in chain:
@@ -225,13 +238,6 @@ def read_nuscenes_scenes(
             sds = [sds[int(order[i])] for i in keep]
             frame_index = np.arange(len(sds), dtype=np.int64)
         else:
-            all_sd = sorted((sd for s in chain for sd in sweeps_by_sample.get(s, [])), key=lambda r: int(r["timestamp"]))
-            sd_ts = np.array([int(r["timestamp"]) * 1000 for r in all_sd], dtype=np.int64)
-            xyz_all, q_all = _ego_poses(all_sd, poses, where)
-            keep = dedupe_timestamps(
-                sd_ts, np.hstack([xyz_all, q_all]), _POSE_NAMES, f"{where}, sample_data.json",
-                lambda i: f"sample_data {all_sd[i].get('token')}",
-            )
             frame_index, ts, pick = select_frames(sd_ts[keep], rate_hz)
             rows = keep[pick]
             sds = [all_sd[i] for i in rows]
@@ -255,6 +261,10 @@ def read_nuscenes_scenes(
                 split=np.array([split] * len(sds), dtype=object),
                 frame_source="log",
                 map_path=map_path if map_path.is_file() else None,
+                track=track,
+                sample_token=np.array(
+                    [sd.get("sample_token") if sd.get("is_key_frame") else None for sd in sds], dtype=object
+                ),
             )
         )
     return out
