@@ -64,12 +64,16 @@ class MissingSampleError(PriorkitError, KeyError):
     """A :class:`priorkit.torch.PriorStore` lookup found no frame for the key (the message names the log,
     the time asked for and the nearest frame's time). A ``KeyError`` too, so ``except KeyError`` works."""
 
-    def __init__(self, message: str, log_id: str, timestamp_ns: int, nearest_ns: int | None = None) -> None:
+    def __init__(
+        self, message: str, log_id: str | None, timestamp_ns: int | None, nearest_ns: int | None = None,
+        sample_token: str | None = None,
+    ) -> None:
         super().__init__(message)
         self.log_id, self.timestamp_ns, self.nearest_ns = log_id, timestamp_ns, nearest_ns
+        self.sample_token = sample_token  # a miss by nuScenes sample token (get_token)
 
     def __str__(self) -> str:  # KeyError would repr() the message
         return str(self.args[0]) if self.args else ""
 
     def __reduce__(self) -> tuple:  # picklable (DataLoader workers send errors to the parent)
-        return (type(self), (str(self), self.log_id, self.timestamp_ns, self.nearest_ns))
+        return (type(self), (str(self), self.log_id, self.timestamp_ns, self.nearest_ns, self.sample_token))

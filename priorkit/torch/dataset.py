@@ -17,7 +17,11 @@ metres), ``hd_class`` / ``sd_class`` [N] int64, ``hd_mask`` / ``sd_mask`` [N] bo
 ``decode_images=False``); ``present`` [4] bool (hd, sd, satellite, sd_raster); ``gt_points`` [M, Q, 2]
 float32 resampled by arc length to Q = ``gt_points`` points, ``gt_class`` [M] int64, ``gt_mask`` [M]
 bool, ``gt_present`` [] bool; ``log_id`` str, ``frame_index`` int, ``timestamp_ns`` int, ``split``
-str | None. An absent source has N = 0 (so after collation its mask is all false) and ``present`` false.
+str | None; schema v1.1: ``sample_token`` str | None (nuScenes key frames), the ego state
+``ego_future`` [K, 2] float32 (ego frame, metres), ``ego_future_valid`` [K] bool, ``ego_velocity`` [2],
+``ego_acceleration`` [2] float32 (ego frame), ``ego_yaw_rate`` [] float32 (rad/s), ``command`` str | None,
+``ego_present`` [] bool and ``ego_absent_reason`` str | None (a frame without ego state, or a v1.0 shard:
+K = 0, zeros, ``ego_present`` false, the reason). An absent source has N = 0 (so after collation its mask is all false) and ``present`` false.
 A prior not in ``priors`` has no data keys and ``present`` false.
 """
 
@@ -40,6 +44,7 @@ from priorkit.geometry.polylines import resample_pieces
 from priorkit.priors.base import PRIOR_NAMES
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, ShardEntry, load_manifest
+from priorkit.shards.schema import EGO_COLUMNS, NO_EGO_IN_V1_0
 
 __all__ = ["PriorDataset", "PriorIterableDataset", "collate_priors", "SourceDropout", "ENCODERS"]
 
@@ -75,6 +80,14 @@ class _Block:
     vec: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # src -> (row offsets, points [K,P,2], classes [K])
     gt: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # row offsets, points [M,Q,2], classes, valid
     images: dict[str, list[bytes | None]]
+    #: schema v1.1 (None-filled for v1.0 shards): per row, the sample token and the ego state columns
+    sample_token: list[str | None] | None = None
+    ego: dict[str, list[Any]] | None = None
+    ego_reason: list[str | None] | None = None
+
+
+#: The schema v1.1 columns a sample carries as they are (read where the shard has them).
+_V11_COLUMNS = ["sample_token", *EGO_COLUMNS, "ego_absent_reason"]
 
 
 def _counts_to_offsets(counts: np.ndarray) -> np.ndarray:
@@ -120,6 +133,8 @@ def _block_from_table(table: Any, p: int, q: int, priors: Sequence[str]) -> _Blo
     if gt_cls.shape[0] != vcounts.shape[0]:
         raise ShardError("gt_points and gt_class disagree in length")
     images = {k: col(k).to_pylist() for k in _RASTER if k in priors}
+    names = set(table.column_names)
+    ego = {k: col(k).to_pylist() for k in EGO_COLUMNS} if "ego_future" in names else None
     return _Block(
         n=n,
         log_id=col("log_id").to_pylist(),
@@ -130,6 +145,9 @@ def _block_from_table(table: Any, p: int, q: int, priors: Sequence[str]) -> _Blo
         vec=vec,
         gt=(row_off, gt_pts, gt_cls, valid),
         images=images,
+        sample_token=col("sample_token").to_pylist() if "sample_token" in names else None,
+        ego=ego,
+        ego_reason=col("ego_absent_reason").to_pylist() if "ego_absent_reason" in names else None,
     )
 
 
@@ -402,6 +420,8 @@ class PriorDataset(Dataset):
         columns = list(_BASE_COLUMNS)
         for src in self.priors:
             columns += [f"{src}_points", f"{src}_class"] if src in _VECTOR else [src]
+        names = set(pf.schema_arrow.names)
+        columns += [c for c in _V11_COLUMNS if c in names]  # schema v1.1; a v1.0 shard has none
         return pf.read_row_group(g, columns=columns)
 
     def _block(self, unit: int) -> _Block:
@@ -490,7 +510,37 @@ class PriorDataset(Dataset):
         out["frame_index"] = int(block.frame_index[row])
         out["timestamp_ns"] = int(block.timestamp_ns[row])
         out["split"] = block.split[row]
+        out["sample_token"] = None if block.sample_token is None else block.sample_token[row]
+        out.update(_ego_item(block, row))
         return out
+
+
+def _ego_item(block: _Block, row: int) -> dict[str, Any]:
+    """The ego-state keys of a sample (zeros, K = 0 and ``ego_present`` false where the frame has none)."""
+    ego = block.ego
+    fut = None if ego is None else ego["ego_future"][row]
+    if fut is None:
+        reason = NO_EGO_IN_V1_0 if block.ego_reason is None else block.ego_reason[row]
+        return {
+            "ego_future": torch.zeros((0, 2), dtype=torch.float32),
+            "ego_future_valid": torch.zeros(0, dtype=torch.bool),
+            "ego_velocity": torch.zeros(2, dtype=torch.float32),
+            "ego_acceleration": torch.zeros(2, dtype=torch.float32),
+            "ego_yaw_rate": torch.tensor(0.0, dtype=torch.float32),
+            "command": None,
+            "ego_present": torch.tensor(False),
+            "ego_absent_reason": reason,
+        }
+    return {
+        "ego_future": torch.from_numpy(np.asarray(fut, np.float32).reshape(-1, 2)),
+        "ego_future_valid": torch.from_numpy(np.asarray(ego["ego_future_valid"][row], bool)),
+        "ego_velocity": torch.from_numpy(np.asarray(ego["ego_velocity"][row], np.float32)),
+        "ego_acceleration": torch.from_numpy(np.asarray(ego["ego_acceleration"][row], np.float32)),
+        "ego_yaw_rate": torch.tensor(float(ego["ego_yaw_rate"][row]), dtype=torch.float32),
+        "command": ego["command"][row],
+        "ego_present": torch.tensor(True),
+        "ego_absent_reason": None,
+    }
 
 
 # ------------------------------------------------------------------------------------------ iterable
@@ -621,6 +671,9 @@ def collate_priors(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     Polylines are padded to the batch's largest N (``*_points`` zeros, ``*_class`` zeros, ``*_mask``
     false), ground-truth elements to the largest M; rasters, ``present`` [B, 4] and ``gt_present`` [B] are
     stacked; ``frame_index`` / ``timestamp_ns`` become int64 [B]; strings and undecoded images stay lists.
+    ``ego_future`` [B, K, 2] / ``ego_future_valid`` [B, K] are padded to the batch's largest K (zeros /
+    false); ``ego_velocity`` / ``ego_acceleration`` [B, 2], ``ego_yaw_rate`` / ``ego_present`` [B] are
+    stacked; ``command``, ``sample_token`` and ``ego_absent_reason`` stay lists.
     """
     if not samples:
         raise ValueError("collate_priors needs at least one sample")
@@ -628,7 +681,11 @@ def collate_priors(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key in first:
         values = [s[key] for s in samples]
-        if key.endswith("_points"):
+        if key == "ego_future":  # [K, 2]: K = 0 where a sample has no ego state
+            out[key] = _pad(values, (2,), np.float32)
+        elif key == "ego_future_valid":
+            out[key] = _pad(values, (), np.bool_)
+        elif key.endswith("_points"):
             out[key] = _pad(values, tuple(values[0].shape[1:]), np.float32)
         elif key.endswith("_class"):
             out[key] = _pad(values, (), np.int64)

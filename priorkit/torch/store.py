@@ -19,8 +19,9 @@ Shards are opened lazily, and only the row group a lookup needs is read and deco
 ``max_open_files`` open files and ``cache_row_groups`` decoded row groups per process. Nothing
 unpicklable is held: in a DataLoader worker (fork or spawn) the files are reopened in that process.
 
-Reads Parquet shards (an MCAP-only folder is refused with a message). ``get_token(sample_token)`` (by
-nuScenes sample token) is not here yet: it needs the ``sample_token`` column of schema v1.1 (issue 13).
+Reads Parquet shards (an MCAP-only folder is refused with a message). ``store.get_token(sample_token)``
+looks a nuScenes key frame up by its sample token (the ``sample_token`` column of schema v1.1, indexed
+with the keys).
 """
 
 from __future__ import annotations
@@ -60,8 +61,7 @@ class PriorStore:
         SchemaError: as for :class:`PriorDataset`.
 
     Lookups raise :class:`~priorkit.errors.MissingSampleError` (a ``KeyError`` and a ``PriorkitError``)
-    naming the log, the time asked for and the nearest frame's time. ``get_token`` is left out until
-    schema v1.1 adds the ``sample_token`` column.
+    naming the log, the time asked for and the nearest frame's time; ``get_token`` misses name the token.
     """
 
     def __init__(
@@ -107,6 +107,7 @@ class PriorStore:
         ds = self._ds
         unit_of = {key: u for u, key in enumerate(ds.units)}
         logs: list[Any] = []
+        tokens: list[Any] = []
         times: list[np.ndarray] = []
         units: list[np.ndarray] = []
         rows: list[np.ndarray] = []
@@ -114,7 +115,8 @@ class PriorStore:
             try:
                 pf = pq.ParquetFile(shard.path, page_checksum_verification=True)
                 try:
-                    table = pf.read(columns=_KEY_COLUMNS)
+                    has_token = "sample_token" in pf.schema_arrow.names  # schema v1.1
+                    table = pf.read(columns=_KEY_COLUMNS + (["sample_token"] if has_token else []))
                 finally:
                     pf.close()
             except Exception as exc:  # a damaged file can make pyarrow raise anything
@@ -126,6 +128,7 @@ class PriorStore:
             if n != sum(shard.rows):
                 raise ShardError(f"shard {shard.path}: {n} key rows, its footer says {sum(shard.rows)} frames")
             logs.append(table.column("log_id").combine_chunks().dictionary_encode())
+            tokens.append(table.column("sample_token").to_pylist() if has_token else [None] * n)
             times.append(table.column("timestamp_ns").to_numpy().astype(np.int64))
             units.append(np.repeat([unit_of[(s, g)] for g in range(len(shard.rows))], shard.rows).astype(np.int32))
             rows.append(np.concatenate([np.arange(r, dtype=np.int32) for r in shard.rows]))
@@ -157,6 +160,22 @@ class PriorStore:
             name: (int(bounds[c]), int(bounds[c + 1])) for c, name in enumerate(names)
         }
         self._ts, self._unit, self._row = ts, unit, row
+        # nuScenes sample tokens (schema v1.1) -> position in the sorted key arrays
+        flat_tokens = [tok for part in tokens for tok in part]
+        self._tokens: dict[str, int] = {}
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(order.size)
+        for pos, tok in enumerate(flat_tokens):
+            if tok is None:
+                continue
+            i = int(inverse[pos])
+            if tok in self._tokens:
+                j = self._tokens[tok]
+                raise ShardError(
+                    f"sample_token {tok!r} is in two frames ({self._where(int(unit[j]), int(row[j]))}; "
+                    f"{self._where(int(unit[i]), int(row[i]))}): a lookup by token would be ambiguous; re-extract {self.root}"
+                )
+            self._tokens[tok] = i
 
     def _where(self, unit: int, row: int) -> str:
         s, g = self._ds.units[unit]
@@ -248,6 +267,33 @@ class PriorStore:
         i, _ = self._find(log_id, t)
         if abs(int(self._ts[i]) - t) > tolerance_ns:
             raise self._miss(log_id, t, i, f"within {tolerance_ns} ns ({tolerance_ns / 1e6:g} ms) of")
+        return self._sample(i)
+
+    @property
+    def sample_tokens(self) -> list[str]:
+        """The nuScenes sample tokens in the store (schema v1.1 shards of nuScenes key frames), sorted."""
+        return sorted(self._tokens)
+
+    def get_token(self, sample_token: str) -> dict[str, Any]:
+        """The sample of the nuScenes key frame whose sample token is ``sample_token`` (the ``token`` of
+        MapTR's / VAD's nuScenes info records).
+
+        Raises:
+            MissingSampleError: no frame has that token (the message says how many tokens the store holds,
+                and why there may be none: not nuScenes, or shards of schema v1.0).
+        """
+        i = self._tokens.get(str(sample_token))
+        if i is None:
+            held = len(self._tokens)
+            why = (
+                f"it holds {held} nuScenes sample token(s)"
+                if held
+                else "it holds no sample token (not nuScenes key frames, or shards of schema v1.0: re-extract them)"
+            )
+            raise MissingSampleError(
+                f"no frame with sample_token {sample_token!r} in {self.root}; {why}", None, None,
+                sample_token=str(sample_token),
+            )
         return self._sample(i)
 
     # ---------------------------------------------------------------------------------- caches
