@@ -20,7 +20,8 @@ bool, ``gt_present`` [] bool; ``log_id`` str, ``frame_index`` int, ``timestamp_n
 str | None; schema v1.1: ``sample_token`` str | None (nuScenes key frames), the ego state
 ``ego_future`` [K, 2] float32 (ego frame, metres), ``ego_future_valid`` [K] bool, ``ego_velocity`` [2],
 ``ego_acceleration`` [2] float32 (ego frame), ``ego_yaw_rate`` [] float32 (rad/s), ``command`` str | None,
-``ego_present`` [] bool and ``ego_absent_reason`` str | None (a frame without ego state, or a v1.0 shard:
+``ego_present`` [] bool and ``ego_absent_reason`` str | None; ``absent_reason`` {hd, sd, satellite, sd_raster,
+gt: str | None} (why each is absent, None where present) (a frame without ego state, or a v1.0 shard:
 K = 0, zeros, ``ego_present`` false, the reason). An absent source has N = 0 (so after collation its mask is all false) and ``present`` false.
 A prior not in ``priors`` has no data keys and ``present`` false.
 """
@@ -52,7 +53,9 @@ __all__ = ["PriorDataset", "PriorIterableDataset", "collate_priors", "SourceDrop
 ENCODERS: tuple[tuple[int, int], ...] = ((0, 1), (2, 3))
 _VECTOR = ("hd", "sd")
 _RASTER = ("satellite", "sd_raster")
-_BASE_COLUMNS = ["log_id", "frame_index", "timestamp_ns", "split", "present", "gt_points", "gt_class"]
+_BASE_COLUMNS = ["log_id", "frame_index", "timestamp_ns", "split", "present", "absent_reason", "gt_points", "gt_class"]
+#: ``absent_reason`` of a prior a dataset was told not to read.
+NOT_READ = "not read (not in the reader's priors)"
 
 
 # ------------------------------------------------------------------------------------------ shards
@@ -77,6 +80,7 @@ class _Block:
     timestamp_ns: np.ndarray
     split: list[str | None]
     present: np.ndarray  # [n, 5] bool: hd, sd, satellite, sd_raster, gt
+    absent_reason: list[dict[str, str | None]]
     vec: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # src -> (row offsets, points [K,P,2], classes [K])
     gt: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # row offsets, points [M,Q,2], classes, valid
     images: dict[str, list[bytes | None]]
@@ -142,6 +146,7 @@ def _block_from_table(table: Any, p: int, q: int, priors: Sequence[str]) -> _Blo
         timestamp_ns=col("timestamp_ns").to_numpy(zero_copy_only=False).astype(np.int64),
         split=col("split").to_pylist(),
         present=present,
+        absent_reason=col("absent_reason").to_pylist(),
         vec=vec,
         gt=(row_off, gt_pts, gt_cls, valid),
         images=images,
@@ -506,6 +511,10 @@ class PriorDataset(Dataset):
         out["gt_mask"] = torch.from_numpy(valid[a:b] & bool(pres[4]))
         out["gt_present"] = torch.tensor(bool(pres[4]))
         out["present"] = torch.from_numpy(present)
+        reasons = block.absent_reason[row]
+        out["absent_reason"] = {
+            k: (reasons.get(k) if k in self.priors or k == "gt" else NOT_READ) for k in (*PRIOR_NAMES, "gt")
+        }
         out["log_id"] = block.log_id[row]
         out["frame_index"] = int(block.frame_index[row])
         out["timestamp_ns"] = int(block.timestamp_ns[row])
