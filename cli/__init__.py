@@ -446,11 +446,20 @@ def plan(config: Path = CONFIG, as_json: bool = _json_option("one object per log
 @app.command(cls=_Command)
 @_handles_errors
 def inspect(out_dir: Path = OUT_DIR, as_json: bool = _json_option("the summary as one object"),
+            card: bool = typer.Option(False, "--card", help="Print the folder's dataset card (_dataset_card.md; "
+                                      "rendered from the shards where the folder has none)."),
             verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
     """Summarise shards: frames, logs, presence per prior with absence reasons, polylines per class, window, CRS."""
     from priorkit.shards.summary import summarize
 
     _logging(verbose, quiet)
+    if card:
+        from priorkit.shards.card import CARD_NAME, render_card
+
+        folder = out_dir.parent if out_dir.is_file() else out_dir
+        written = folder / CARD_NAME
+        typer.echo(written.read_text(encoding="utf-8") if written.is_file() else render_card(folder), nl=False)
+        return
     s = summarize(out_dir)
     if as_json:
         typer.echo(json.dumps(s, indent=1))

@@ -30,6 +30,7 @@ from priorkit.pipeline.outdir import (
     write_twin,
 )
 from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, result_from_row, set_local_writer
+from priorkit.shards.card import write_dataset_card
 from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_stem
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import read_osm_roads
@@ -228,6 +229,7 @@ def _extract_locked(
     manifest.failures = report.failures
     manifest.save(out_dir)
     report.presence = _presence_over(manifest, set(run_logs))
+    write_dataset_card(out_dir)  # _dataset_card.md (issue 13); never fails the run
     return report
 
 

@@ -21,6 +21,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from priorkit.errors import PriorkitError, SchemaError
+from priorkit.shards.card import CARD_NAME
 from priorkit.shards.files import sha256_of_file
 from priorkit.storage import LOCK_NAME
 from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, Manifest, ShardEntry, load_manifest, manifest_path
@@ -244,7 +245,7 @@ def _without_hints(message: str) -> str:
 def _check_foreign(report: ValidationReport, out_dir: Path, manifest: Manifest) -> None:
     listed = set(manifest.shards)
     for child in sorted(out_dir.iterdir()):
-        if child.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME, LOCK_NAME) or child.name in listed:
+        if child.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME, LOCK_NAME, CARD_NAME) or child.name in listed:
             continue
         if _TEMPORARY.match(child.name):
             report.add(child, "leftover", "an unfinished temporary file of a killed run; delete it "
