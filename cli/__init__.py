@@ -698,21 +698,26 @@ def eval_(
     predictions: Path = typer.Argument(..., metavar="PREDICTIONS", help="Predictions Parquet: log_id, timestamp_ns, pred_points, pred_class, pred_score [, subset]."),
     shard_dir: Path = typer.Argument(..., metavar="DIR", help="The output folder of `priorkit extract` holding the ground truth."),
     by_subset: bool = typer.Option(False, "--by-subset", help="Also score each presence subset (the paper's powerset table)."),
-    planning: bool = typer.Option(False, "--planning", help="Planning L2 at 1/2/3 s against the shards' ego_future."),
+    planning: bool = typer.Option(False, "--planning", help="Also planning L2 at 1/2/3 s of the file's pred_ego_future against the shards' ego_future."),
     split: Optional[str] = typer.Option(None, "--split", metavar="SPLIT", help="Score only the frames of this split (train, val, ...)."),
     as_json: bool = _json_option("the result as one object"),
     verbose: int = VERBOSE,
     quiet: bool = QUIET,
 ) -> None:
     """Score predicted map elements with MapTR's Chamfer-distance AP (0.5 / 1.0 / 1.5 m) per class, and mAP."""
-    from priorkit.eval import evaluate_files, format_result, format_subset_table
+    from priorkit.eval import evaluate_files, format_planning, format_result, format_subset_table
 
     _logging(verbose, quiet)
     result = evaluate_files(predictions, shard_dir, by_subset=by_subset, split=split, planning=planning)
     if as_json:
         typer.echo(json.dumps(result))
         return
+    if "AP" not in result:  # a planning-only predictions file
+        typer.echo(format_planning(result["planning"]))
+        return
     typer.echo(format_result(result))
+    if planning:
+        typer.echo("\n" + format_planning(result["planning"]))
     if by_subset:
         typer.echo("\nAP per presence subset (%, mean over 0.5 / 1.0 / 1.5 m):")
         typer.echo(format_subset_table(result))

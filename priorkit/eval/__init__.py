@@ -4,8 +4,8 @@
   (:func:`evaluate_map`, pure NumPy), scored from a predictions Parquet file against a shard folder's
   ground truth (:func:`evaluate_files`, ``priorkit eval``), optionally per presence subset (the paper's
   powerset table).
-- Planning: L2 of planned waypoints at 1 / 2 / 3 s (:func:`planning_l2`, on arrays; the shards do not carry
-  the ego's future yet, so ``priorkit eval --planning`` says so and stops).
+- Planning: L2 of planned waypoints at 1 / 2 / 3 s (:func:`planning_l2`, on arrays), and against the shards'
+  ``ego_future`` (:func:`evaluate_planning`, ``priorkit eval --planning``).
 
 Needs only the base install (NumPy, pyarrow); no torch.
 """
@@ -37,6 +37,7 @@ from priorkit.eval.map_ap import (
     tally_frames,
 )
 from priorkit.eval.planning import HORIZONS_S, planning_l2
+from priorkit.eval.planning_files import PLAN_COLUMN, evaluate_planning, format_planning
 from priorkit.eval.report import check_planning, evaluate_files, format_result, format_subset_table
 
 __all__ = [
@@ -54,6 +55,9 @@ __all__ = [
     "check_planning",
     "evaluate_files",
     "evaluate_map",
+    "evaluate_planning",
+    "format_planning",
+    "PLAN_COLUMN",
     "format_result",
     "format_subset_table",
     "frame_tp_fp",

@@ -33,7 +33,7 @@ from priorkit.eval.io import (
 from priorkit.eval.map_ap import Elements, tally_frames
 from priorkit.schemas import ELEMENT_CLASS_NAMES
 
-#: Column of the shards that ``--planning`` scores against (issue 13 adds it).
+#: Column of the shards that ``--planning`` scores against (schema v1.1).
 EGO_FUTURE_COLUMN = "ego_future"
 #: The paper's column labels, in its order (ped, div, bou).
 PAPER_CLASS_ORDER: tuple[tuple[str, str], ...] = (("ped_crossing", "ped"), ("divider", "div"), ("boundary", "bou"))
@@ -41,18 +41,17 @@ PRIOR_LABELS: tuple[str, ...] = ("HD", "SD", "Sat", "SDr")
 
 
 def check_planning(shard_dir: str | Path) -> None:
-    """Raise the one-line reason ``--planning`` cannot run on these shards.
+    """Raise the one-line reason ``--planning`` cannot run on these shards (none where they carry
+    ``ego_future``, schema v1.1).
 
     Raises:
-        EvalError: always, until the shards carry ``ego_future`` and its reader exists.
+        EvalError: the shards have no ``ego_future`` column.
     """
     columns = shard_columns(shard_dir)
     if EGO_FUTURE_COLUMN not in columns:
-        raise EvalError(f"{shard_dir}: the shards have no {EGO_FUTURE_COLUMN} column, so there is no true ego "
-                        "trajectory to score planning L2 against; drop --planning (planning needs shards that "
-                        "carry the ego's future, not extracted yet)")
-    raise EvalError(f"{shard_dir}: the shards have {EGO_FUTURE_COLUMN}, but this priorkit cannot read it yet; "
-                    "upgrade priorkit or drop --planning")
+        raise EvalError(f"{shard_dir}: the shards have no {EGO_FUTURE_COLUMN} column (frame schema v1.0), so there "
+                        "is no true ego trajectory to score planning L2 against; re-extract them with this priorkit "
+                        "or drop --planning")
 
 
 def _pairs(preds: Predictions, gt: GroundTruth, subsets: Sequence[str]) -> Iterator[tuple[Elements, Elements]]:
@@ -76,17 +75,25 @@ def evaluate_files(
     Args:
         by_subset: also score each presence subset on its own (needs the ``subset`` column).
         split: score only the frames of this split ("train", "val", ...); None: every frame.
-        planning: planning L2 against ``ego_future`` (fails: the shards do not carry it yet).
+        planning: also planning L2 of the file's ``pred_ego_future`` against the shards' ``ego_future``
+            (:mod:`priorkit.eval.planning_files`; ``result["planning"]``); a file without map predictions
+            (no ``pred_points``) is scored on planning alone.
         frames: score only these (log_id, timestamp_ns) frames of the shards (API only: a training script's
             own validation frames where the shards have no split column).
 
     Raises:
         EvalError: see :func:`~priorkit.eval.io.read_predictions` and
             :func:`~priorkit.eval.io.read_ground_truth`; also a prediction for a frame not in the shards,
-            several subsets without ``by_subset``, ``by_subset`` without a subset column, ``planning``.
+            several subsets without ``by_subset``, ``by_subset`` without a subset column, ``planning`` on shards
+            without ``ego_future`` or a file without ``pred_ego_future``.
     """
     if planning:
+        from priorkit.eval.planning_files import evaluate_planning
+
         check_planning(shard_dir)
+        plan = evaluate_planning(predictions, shard_dir, split)
+        if "pred_points" not in shard_columns_of(predictions):  # a planner's file: planning alone
+            return {"planning": plan, "split": split, "predictions": str(predictions), "shards": str(shard_dir)}
     preds = read_predictions(predictions)
     gt = read_ground_truth(shard_dir, split)
     if frames is not None:
@@ -128,7 +135,19 @@ def evaluate_files(
     )
     if by_subset:
         result["by_subset"] = {sub: tally.result().to_json() for sub, tally in tallies.items()}
+    if planning:
+        result["planning"] = plan
     return result
+
+
+def shard_columns_of(path: str | Path) -> tuple[str, ...]:
+    """The columns of a predictions Parquet file (empty where it cannot be read: the reader says why)."""
+    import pyarrow.parquet as pq
+
+    try:
+        return tuple(pq.read_schema(path).names)
+    except Exception:  # read_predictions / evaluate_planning report an unreadable file
+        return ()
 
 
 def _pct(value: float | None, width: int = 6) -> str:
