@@ -76,10 +76,10 @@ def test_inspect_card_prints_it(demo: Path, tmp_path: Path) -> None:
 
 def test_hugging_face_datasets_reads_the_folder_offline(demo: Path, tmp_path: Path, monkeypatch) -> None:
     """The folder form (``load_dataset(out_dir)``: the parquet builder inferred, other files filtered out by
-    extension) and the parquet builder on the shards' glob. The issue's ``load_dataset("parquet",
-    data_dir=out_dir)`` is not among them: datasets 5.2 hands that builder every file of the folder with a
-    data extension, ``_manifest.json`` and ``_dataset_card.md`` included (it skips only ``.`` names), and
-    fails on them (docs/integrations.md says so)."""
+    extension), the parquet builder on the shards' glob, and ``data_dir`` with ``on_bad_files="skip"``.
+    The issue's plain ``load_dataset("parquet", data_dir=out_dir)`` is not among them: datasets 5.2 hands
+    that builder every file of the folder with a data extension, ``_manifest.json`` and ``_dataset_card.md``
+    included (it skips only ``.`` names), and fails on them (docs/integrations.md says so)."""
     monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("HF_HOME", str(tmp_path / "hf-home"))
@@ -90,6 +90,7 @@ def test_hugging_face_datasets_reads_the_folder_offline(demo: Path, tmp_path: Pa
     for ds in (
         datasets.load_dataset(str(demo), cache_dir=str(tmp_path / "hf-cache")),
         datasets.load_dataset("parquet", data_files=str(demo / "*.parquet"), cache_dir=str(tmp_path / "hf-cache")),
+        datasets.load_dataset("parquet", data_dir=str(demo), on_bad_files="skip", cache_dir=str(tmp_path / "hf-c2")),
     ):
         split = ds["train"]
         assert split.num_rows == 160

@@ -187,7 +187,7 @@ def test_foxglove_layout_shows_the_shard_topics() -> None:
     images = {v["imageMode"]["imageTopic"] for k, v in panels.items() if k.startswith("Image!")}
     assert images == {"/prior/satellite", "/prior/sd_raster"}
     used = {t for t in three_d["topics"]} | images | {panels["map!gps"]["followTopic"], panels["RawMessages!frame"]["topicPath"]}
-    assert used <= set(TOPICS)
+    assert used == set(TOPICS)  # a panel on every topic
 
     def leaves(node):
         return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
@@ -217,3 +217,29 @@ def test_wire_encoded_scene_equals_the_protobuf_api(shardgen) -> None:
     assert SceneUpdate.FromString(empty) == SceneUpdate.FromString(
         build.scene_reference(stamp, "sd", [], np.zeros(0, np.int8))
     )
+
+
+def test_the_documented_decoder_reads_every_channel(demo_dir: Path) -> None:
+    """docs/mcap.md's decoder, run as written, on a real demo shard written as MCAP."""
+    import re
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "mcap.md").read_text(encoding="utf-8")
+    code = re.search(r"```python\n(.*?)```", doc, re.S).group(1)
+    manifest = load_manifest(demo_dir)
+    entry = next(e for e in manifest.shards.values() if e.format == "parquet")
+    table, md = read_parquet_shard(demo_dir / entry.name)
+    path = demo_dir.parent / "doc.mcap"
+    write_mcap_shard(table, md, path)
+    code = code.replace('"out/demo/SHARD.mcap"', repr(str(path)))
+    scope: dict = {}
+    exec(compile(code, "docs/mcap.md", "exec"), scope)
+    shard = scope["shard"]
+    assert set(shard) == set(TOPICS) - {"/prior/satellite"}  # the demo has no satellite: no message
+    n = table.num_rows
+    for topic in ("/tf", "/gps", "/prior/hd", "/prior/sd", "/gt/map", "/priorkit/frame", "/prior/sd_raster"):
+        assert len(shard[topic]) == n, topic
+    frames = shard["/priorkit/frame"]
+    assert [f["frame_index"] for f in frames] == table.column("frame_index").to_pylist()
+    assert frames[0]["ego_future"] == table.column("ego_future")[0].as_py()
+    assert shard["/tf"][0].translation.x == table.column("ego_x")[0].as_py()
+    assert len(scope["sd"]) == len(table.column("sd_class")[0].as_py())
