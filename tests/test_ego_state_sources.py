@@ -150,3 +150,22 @@ def test_ego_settings_from_the_config(tmp_path: Path) -> None:
     assert {len(r["ego_future"]) for r in rows} == {10}
     md = pq.read_schema(sorted(out.glob("*.parquet"))[0]).metadata[b"priorkit"]
     assert b'"future_rate_hz": 5.0' in md
+
+
+def test_ego_config_errors_and_hash(tmp_path: Path) -> None:
+    from priorkit.errors import ConfigError
+
+    base = f'[frames]\nsource = "av2"\nlogs = ["{LOG}"]\n'
+    cfg = tmp_path / "a.toml"
+    cfg.write_text(base)
+    plain = priorkit.load_config(cfg).config_hash()
+    cfg.write_text(base + "[ego]\nfuture_horizon_s = 3.0\n")  # the defaults, spelled out: the same hash
+    assert priorkit.load_config(cfg).config_hash() == plain
+    cfg.write_text(base + "[ego]\nfuture_rate_hz = 10.0\n")
+    assert priorkit.load_config(cfg).config_hash() != plain
+    for bad, words in (("future_rate_hz = 0.7", "whole number of waypoints"), ("command_threshold_m = -1.0", "> 0"),
+                       ("horizon = 3.0", "unknown key")):
+        cfg.write_text(base + f"[ego]\n{bad}\n")
+        with pytest.raises(ConfigError, match=words) as info:
+            priorkit.load_config(cfg)
+        assert str(cfg) in str(info.value)
