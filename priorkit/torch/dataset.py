@@ -86,7 +86,7 @@ class _Block:
     images: dict[str, list[bytes | None]]
     #: schema v1.1 (None-filled for v1.0 shards): per row, the sample token and the ego state columns
     sample_token: list[str | None] | None = None
-    ego: dict[str, list[Any]] | None = None
+    ego: dict[str, Any] | None = None
     ego_reason: list[str | None] | None = None
 
 
@@ -138,7 +138,7 @@ def _block_from_table(table: Any, p: int, q: int, priors: Sequence[str]) -> _Blo
         raise ShardError("gt_points and gt_class disagree in length")
     images = {k: col(k).to_pylist() for k in _RASTER if k in priors}
     names = set(table.column_names)
-    ego = {k: col(k).to_pylist() for k in EGO_COLUMNS} if "ego_future" in names else None
+    ego = _ego_block(col) if "ego_future" in names else None
     return _Block(
         n=n,
         log_id=col("log_id").to_pylist(),
@@ -154,6 +154,31 @@ def _block_from_table(table: Any, p: int, q: int, priors: Sequence[str]) -> _Blo
         ego=ego,
         ego_reason=col("ego_absent_reason").to_pylist() if "ego_absent_reason" in names else None,
     )
+
+
+def _ego_block(col: Any) -> dict[str, Any]:
+    """The v1.1 ego columns of a row group as arrays: ``has`` [n], ``offsets`` [n + 1] into ``future``
+    [W, 2] / ``valid`` [W], ``velocity`` / ``acceleration`` [n, 2] and ``yaw_rate`` [n] (zeros where
+    null), ``command`` [n] (list)."""
+    fut = col("ego_future")
+    has = ~fut.is_null().to_numpy(zero_copy_only=False)
+    n = has.shape[0]
+
+    def pairs(name: str) -> np.ndarray:
+        out = np.zeros((n, 2), np.float32)
+        out[has] = col(name).flatten().to_numpy(zero_copy_only=False).reshape(-1, 2)
+        return out
+
+    return {
+        "has": has,
+        "offsets": _counts_to_offsets(_list_lengths(fut)),
+        "future": fut.flatten().flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, 2),
+        "valid": col("ego_future_valid").flatten().to_numpy(zero_copy_only=False).astype(bool),
+        "velocity": pairs("ego_velocity"),
+        "acceleration": pairs("ego_acceleration"),
+        "yaw_rate": col("ego_yaw_rate").fill_null(0.0).to_numpy(zero_copy_only=False).astype(np.float32),
+        "command": col("command").to_pylist(),
+    }
 
 
 def _decode_image(data: bytes, h: int, w: int, where: str) -> torch.Tensor:
@@ -527,8 +552,7 @@ class PriorDataset(Dataset):
 def _ego_item(block: _Block, row: int) -> dict[str, Any]:
     """The ego-state keys of a sample (zeros, K = 0 and ``ego_present`` false where the frame has none)."""
     ego = block.ego
-    fut = None if ego is None else ego["ego_future"][row]
-    if fut is None:
+    if ego is None or not ego["has"][row]:
         reason = NO_EGO_IN_V1_0 if block.ego_reason is None else block.ego_reason[row]
         return {
             "ego_future": torch.zeros((0, 2), dtype=torch.float32),
@@ -540,12 +564,13 @@ def _ego_item(block: _Block, row: int) -> dict[str, Any]:
             "ego_present": torch.tensor(False),
             "ego_absent_reason": reason,
         }
+    a, b = ego["offsets"][row], ego["offsets"][row + 1]
     return {
-        "ego_future": torch.from_numpy(np.asarray(fut, np.float32).reshape(-1, 2)),
-        "ego_future_valid": torch.from_numpy(np.asarray(ego["ego_future_valid"][row], bool)),
-        "ego_velocity": torch.from_numpy(np.asarray(ego["ego_velocity"][row], np.float32)),
-        "ego_acceleration": torch.from_numpy(np.asarray(ego["ego_acceleration"][row], np.float32)),
-        "ego_yaw_rate": torch.tensor(float(ego["ego_yaw_rate"][row]), dtype=torch.float32),
+        "ego_future": torch.from_numpy(ego["future"][a:b].copy()),
+        "ego_future_valid": torch.from_numpy(ego["valid"][a:b].copy()),
+        "ego_velocity": torch.from_numpy(ego["velocity"][row].copy()),
+        "ego_acceleration": torch.from_numpy(ego["acceleration"][row].copy()),
+        "ego_yaw_rate": torch.tensor(float(ego["yaw_rate"][row]), dtype=torch.float32),
         "command": ego["command"][row],
         "ego_present": torch.tensor(True),
         "ego_absent_reason": None,
