@@ -169,3 +169,46 @@ def test_ego_config_errors_and_hash(tmp_path: Path) -> None:
         with pytest.raises(ConfigError, match=words) as info:
             priorkit.load_config(cfg)
         assert str(cfg) in str(info.value)
+
+
+def test_gps_log_future_from_every_fix_against_pyproj(tmp_path: Path) -> None:
+    """A GPS log at 10 Hz extracted at 1 Hz: the future comes from every fix (projected with pyproj's
+    transverse Mercator at the first fix, independently of priorkit), not from the 1 Hz frames."""
+    import csv
+
+    import pyproj
+
+    gps = ROOT / "examples/pittsburgh/data/gps_drive.csv"
+    out = _extract(tmp_path, f'source = "gps"\nlogs = ["{gps}"]\nrate_hz = 1.0')
+    rows = _rows(out)
+    with gps.open() as fh:
+        fixes = list(csv.DictReader(fh))
+    t = np.array([round(float(f["timestamp_s"]) * 1e9) for f in fixes], np.int64)
+    lat = np.array([float(f["lat"]) for f in fixes])
+    lon = np.array([float(f["lon"]) for f in fixes])
+    tm = pyproj.Proj(proj="tmerc", lat_0=lat[0], lon_0=lon[0], k=1, ellps="WGS84")
+    x, y = tm(lon, lat)
+    checked = 0
+    for row in rows:
+        i = int(np.argmin(np.abs(t - (row["timestamp_ns"] - rows[0]["timestamp_ns"] + t[0]))))
+        assert (row["ego_x"], row["ego_y"]) == pytest.approx((x[i], y[i]), abs=1e-3)
+        c, s = np.cos(row["yaw"]), np.sin(row["yaw"])
+        for k, (pt, ok) in enumerate(zip(row["ego_future"], row["ego_future_valid"]), start=1):
+            j = i + 5 * k  # 0.5 s at 10 Hz: a fix, not a frame
+            assert ok == (j < len(t))
+            if ok:
+                d = (x[j] - x[i], y[j] - y[i])
+                np.testing.assert_allclose(pt, (c * d[0] + s * d[1], -s * d[0] + c * d[1]), atol=2e-3)
+                checked += 1
+    assert len(rows) == 17 and checked > 60  # 0 .. 16 s from fixes at 0 .. 15.9 s
+
+
+def test_nuscenes_at_a_rate_gives_tokens_to_key_frames_only(tmp_path: Path) -> None:
+    from priorkit.sources.nuscenes import read_nuscenes_scenes
+
+    mk = _mk_nuscenes()
+    east = read_nuscenes_scenes(mk.make_nuscenes(tmp_path / "nuscenes"), "v1.0-mini", rate_hz=10.0)[0]
+    key = [tok is not None for tok in east.sample_token]
+    # key frames every 0.5 s: every fifth 10 Hz frame
+    assert key == [k % 5 == 0 for k in range(len(east))]
+    assert east.sample_token[10] == "sample-0-002" and len(east.track) > len(east)
