@@ -220,7 +220,7 @@ def read_nuscenes_scenes(
         track = PoseTrack(
             sd_ts[keep], xyz_all[keep, 0].copy(), xyz_all[keep, 1].copy(),
             yaw_from_quaternion_wxyz(q_all[keep, 0], q_all[keep, 1], q_all[keep, 2], q_all[keep, 3]),
-        )
+        ) if len(keep) else None  # no LIDAR_TOP sample_data: the key-frame check below names it
         if rate_hz is None:
             sds = []
             for s in chain:
