@@ -15,10 +15,12 @@ pieces everywhere, not just at the edge.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import osmium
@@ -31,7 +33,10 @@ from priorkit.geometry.polylines import segments_of
 from priorkit.geometry.projection import LogCRS
 from priorkit.schemas import SD_CLASS_NAMES, osm_highway_class
 
-__all__ = ["OsmRoads", "RoadNetwork", "read_osm_roads", "check_missing_nodes", "project_roads", "OSM_ATTRIBUTION"]
+__all__ = [
+    "OsmRoads", "RoadNetwork", "RoadScan", "read_osm_roads", "check_missing_nodes", "project_roads", "roads_in_bbox",
+    "select_pieces", "piece_bounds", "road_ways", "header_box", "check_path", "OSM_ATTRIBUTION",
+]
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +64,9 @@ class OsmRoads:
     (``missing_nodes`` distinct node ids), of which ``hole_node_refs`` are holes (between located nodes of
     a way, or in a way with no located node); the rest are at a way's end, as a cut without complete ways
     leaves them.
+
+    ``extract_ways``: the way pieces of the whole extract where these arrays hold only part of it (the
+    roads near a log, :func:`roads_in_bbox`, or the tiles a log loads from the cache); None: all of them.
     """
 
     path: Path
@@ -75,6 +83,7 @@ class OsmRoads:
     missing_node_refs: int = 0
     missing_nodes: int = 0
     hole_node_refs: int = 0
+    extract_ways: int | None = None
 
     @property
     def hole_fraction(self) -> float:
@@ -96,7 +105,7 @@ class OsmRoads:
         return {
             "kind": "osm-file",
             "file": self.path.name,
-            "ways": self.count,
+            "ways": self.count if self.extract_ways is None else self.extract_ways,
             "bounds_lonlat": list(self.bounds_lonlat),
             "bounds_source": self.bounds_source,
             "skipped_short": self.skipped_short,
@@ -111,7 +120,59 @@ class OsmRoads:
         }
 
 
-def _check_path(path: Path) -> None:
+def piece_bounds(roads: OsmRoads) -> np.ndarray:
+    """[N, 4] (min_lon, min_lat, max_lon, max_lat) of every way piece (computed once per extract object)."""
+    cached = _PIECE_BOUNDS.get(id(roads))
+    if cached is not None and cached[0] is roads:
+        return cached[1]
+    if roads.count:
+        starts = roads.offsets[:-1]
+        lo = np.minimum.reduceat(roads.lonlat, starts, axis=0)
+        hi = np.maximum.reduceat(roads.lonlat, starts, axis=0)
+        bounds = np.column_stack([lo, hi])
+    else:
+        bounds = np.zeros((0, 4))
+    if len(_PIECE_BOUNDS) >= 4:
+        _PIECE_BOUNDS.pop(next(iter(_PIECE_BOUNDS)))
+    _PIECE_BOUNDS[id(roads)] = (roads, bounds)
+    return bounds
+
+
+_PIECE_BOUNDS: dict[int, tuple[OsmRoads, np.ndarray]] = {}
+
+
+def roads_in_bbox(roads: OsmRoads, bbox_lonlat: tuple[float, float, float, float]) -> OsmRoads:
+    """The way pieces whose bounding box meets ``bbox_lonlat`` (min_lon, min_lat, max_lon, max_lat), whole
+    and in their order; the extract's coverage and counts are kept (``extract_ways`` says how many pieces
+    the extract holds).
+
+    A segment that meets a window lies in a piece whose box meets any box holding the window, so a log's
+    SD priors from the roads in its (padded) box are those from all of the extract's roads.
+    """
+    b = piece_bounds(roads)
+    min_lon, min_lat, max_lon, max_lat = bbox_lonlat
+    keep = (b[:, 0] <= max_lon) & (b[:, 2] >= min_lon) & (b[:, 1] <= max_lat) & (b[:, 3] >= min_lat)
+    return select_pieces(roads, np.flatnonzero(keep))
+
+
+def select_pieces(roads: OsmRoads, pieces: np.ndarray) -> OsmRoads:
+    """The way pieces ``pieces`` [K] (ascending indices) of ``roads``, as an extract of their own."""
+    pieces = np.asarray(pieces, dtype=np.int64)
+    starts, stops = roads.offsets[pieces], roads.offsets[pieces + 1]
+    counts = stops - starts
+    total = int(counts.sum())
+    idx = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + np.arange(total, dtype=np.int64)
+    return dataclasses.replace(
+        roads,
+        lonlat=roads.lonlat[idx] if total else np.zeros((0, 2)),
+        offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        sd_class=roads.sd_class[pieces],
+        way_id=roads.way_id[pieces],
+        extract_ways=roads.count if roads.extract_ways is None else roads.extract_ways,
+    )
+
+
+def check_path(path: Path) -> None:
     if not path.exists():
         raise OsmError(
             f"OSM extract {path} does not exist; check [sd] osm in the config, or use overpass = \"URL\" "
@@ -125,7 +186,7 @@ def _check_path(path: Path) -> None:
         raise OsmError(f"OSM extract {path} is empty; re-download or re-export it")
 
 
-def _header_box(path: Path) -> tuple[float, float, float, float] | None:
+def header_box(path: Path) -> tuple[float, float, float, float] | None:
     reader = osmium.io.Reader(str(path), osmium.osm.osm_entity_bits.NOTHING)
     try:
         box = reader.header().box()
@@ -158,7 +219,7 @@ def read_osm_roads(path: str | Path, max_missing_node_fraction: float = DEFAULT_
             ``max_missing_node_fraction`` allows.
     """
     path = Path(path)
-    _check_path(path)
+    check_path(path)
     st = path.stat()
     roads = _read_cached(str(path.resolve()), st.st_size, st.st_mtime_ns)
     check_missing_nodes(roads, max_missing_node_fraction)
@@ -185,64 +246,123 @@ def check_missing_nodes(roads: OsmRoads, max_missing_node_fraction: float = DEFA
     )
 
 
+class RoadScan:
+    """The road ways of an extract as pyosmium streams them: split into pieces, classified, counted.
+
+    One definition for the direct read (:func:`read_osm_roads`) and the tiled cache
+    (:mod:`priorkit.sources.osm_cache`), so both keep the same pieces, classes and missing-node counts.
+    :meth:`add_way` takes one pyosmium way (with node locations) and calls ``emit(cls, way_id, lon, lat)``
+    for each of its pieces (lists of >= 2 located points, in the way's order).
+    """
+
+    def __init__(self) -> None:
+        self.skipped = self.dropped = self.split = 0
+        self.refs = self.missing_refs = self.holes = self.road_ways = 0
+        self.missing_ids: set[int] = set()
+
+    def add_way(self, way: "osmium.osm.Way", emit: "Callable[[int, int, list[float], list[float]], None]") -> None:
+        """Split one ``highway`` way at its nodes without a location and emit its pieces."""
+        tags = way.tags
+        cls = osm_highway_class(tags.get("highway", ""), {"area": tags.get("area", "")})
+        if cls is None:
+            self.dropped += 1
+            return
+        self.road_ways += 1
+        lon: list[float] = []
+        lat: list[float] = []
+        emitted, skipped_before = 0, self.skipped
+        missing = False
+        located = False  # a located node seen in this way
+        gap = 0  # missing references since the last located one
+        for node in way.nodes:
+            self.refs += 1
+            loc = node.location
+            if loc.valid():
+                lon.append(loc.lon)
+                lat.append(loc.lat)
+                self.holes += gap if located else 0  # a gap between located nodes is a hole; a leading one is a cut end
+                located, gap = True, 0
+                continue
+            missing = True
+            self.missing_refs += 1
+            gap += 1
+            self.missing_ids.add(node.ref)
+            emitted += self._close_run(lon, lat, cls, way.id, emit)
+            lon, lat = [], []
+        emitted += self._close_run(lon, lat, cls, way.id, emit)
+        self.holes += 0 if located else gap  # a way with no located node at all is lost, not cut
+        self.split += missing
+        if not emitted and self.skipped == skipped_before:
+            self.skipped += 1  # a way with no located node at all
+
+    def _close_run(self, lon: list[float], lat: list[float], cls: int, way_id: int, emit: "Callable[..., None]") -> int:
+        """End a run of located nodes: emit it as a piece if it has >= 2 points, else count it skipped."""
+        if len(lon) >= 2:
+            emit(cls, way_id, lon, lat)
+            return 1
+        if len(lon) == 1:
+            self.skipped += 1
+        return 0
+
+    def log_summary(self, path: Path, pieces: int) -> None:
+        """The INFO line and, where nodes are missing, the WARNING of a finished scan."""
+        log.info(
+            "read %d road ways from %s (%d dropped as not roads, %d pieces skipped as too short, %d split at "
+            "nodes without location)", pieces, path.name, self.dropped, self.skipped, self.split,
+        )
+        if self.missing_refs:
+            log.warning(
+                "OSM extract %s: %d of %d road ways reference %d node(s) the file does not hold (%d of %d node "
+                "references, %.2f%%: %d at a way's end, %d holes inside ways); those roads end short or are split there%s",
+                path.name, self.split, self.road_ways, len(self.missing_ids),
+                self.missing_refs, self.refs, 100.0 * self.missing_refs / self.refs, self.missing_refs - self.holes,
+                self.holes,
+                "; the extract looks cut without complete ways (osmium extract --strategy complete_ways)"
+                if not self.holes else "",
+            )
+
+
+def road_ways(path: Path, locations: str = "flex_mem") -> "osmium.FileProcessor":
+    """pyosmium's stream of the ``highway`` ways of an extract, with node locations (``locations``: the
+    node-location index, e.g. ``"sparse_file_array,/tmp/idx"`` for an extract larger than memory)."""
+    return (
+        osmium.FileProcessor(str(path))
+        .with_locations(locations)
+        .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY))
+        .with_filter(osmium.filter.KeyFilter("highway"))
+    )
+
+
+def unreadable(path: Path, exc: BaseException) -> OsmError:
+    """The error for an extract libosmium cannot read."""
+    return OsmError(f"OSM extract {path} cannot be read ({exc}); it may be truncated or not an OSM file: re-download it")
+
+
 def _read(path: Path) -> OsmRoads:
     lon: list[float] = []
     lat: list[float] = []
     counts: list[int] = []
     classes: list[int] = []
     way_ids: list[int] = []
-    skipped = dropped = split = 0
-    refs = missing_refs = holes = road_ways = 0
-    missing_ids: set[int] = set()
+
+    def emit(cls: int, way_id: int, plon: list[float], plat: list[float]) -> None:
+        lon.extend(plon)
+        lat.extend(plat)
+        counts.append(len(plon))
+        classes.append(cls)
+        way_ids.append(way_id)
+
+    scan = RoadScan()
     try:
-        header_box = _header_box(path)
-        processor = (
-            osmium.FileProcessor(str(path))
-            .with_locations()
-            .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY))
-            .with_filter(osmium.filter.KeyFilter("highway"))
-        )
-        for way in processor:
-            tags = way.tags
-            cls = osm_highway_class(tags.get("highway", ""), {"area": tags.get("area", "")})
-            if cls is None:
-                dropped += 1
-                continue
-            road_ways += 1
-            run = 0
-            kept_before, skipped_before = len(counts), skipped
-            missing = False
-            located = False  # a located node seen in this way
-            gap = 0  # missing references since the last located one
-            for node in way.nodes:
-                refs += 1
-                loc = node.location
-                if loc.valid():
-                    lon.append(loc.lon)
-                    lat.append(loc.lat)
-                    run += 1
-                    holes += gap if located else 0  # a gap between located nodes is a hole; a leading one is a cut end
-                    located, gap = True, 0
-                    continue
-                missing = True
-                missing_refs += 1
-                gap += 1
-                missing_ids.add(node.ref)
-                skipped += _close_run(run, counts, classes, way_ids, lon, lat, cls, way.id)
-                run = 0
-            skipped += _close_run(run, counts, classes, way_ids, lon, lat, cls, way.id)
-            holes += 0 if located else gap  # a way with no located node at all is lost, not cut
-            split += missing
-            if len(counts) == kept_before and skipped == skipped_before:
-                skipped += 1  # a way with no located node at all
+        box = header_box(path)
+        for way in road_ways(path):
+            scan.add_way(way, emit)
     except Exception as exc:  # libosmium's errors (RuntimeError, InvalidLocationError, ...): a bad file
-        raise OsmError(
-            f"OSM extract {path} cannot be read ({exc}); it may be truncated or not an OSM file: re-download it"
-        ) from None
+        raise unreadable(path, exc) from None
     lonlat = np.column_stack([np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)]) if lon else np.zeros((0, 2))
     offsets = np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))]).astype(np.int64)
-    if header_box is not None:
-        bounds, source = header_box, "header"
+    if box is not None:
+        bounds, source = box, "header"
     elif lonlat.shape[0]:
         bounds = (float(lonlat[:, 0].min()), float(lonlat[:, 1].min()), float(lonlat[:, 0].max()), float(lonlat[:, 1].max()))
         source = "nodes"
@@ -256,53 +376,16 @@ def _read(path: Path) -> OsmRoads:
         way_id=np.asarray(way_ids, dtype=np.int64),
         bounds_lonlat=bounds,
         bounds_source=source,
-        skipped_short=skipped,
-        dropped=dropped,
-        split_missing=split,
-        way_node_refs=refs,
-        missing_node_refs=missing_refs,
-        missing_nodes=len(missing_ids),
-        hole_node_refs=holes,
+        skipped_short=scan.skipped,
+        dropped=scan.dropped,
+        split_missing=scan.split,
+        way_node_refs=scan.refs,
+        missing_node_refs=scan.missing_refs,
+        missing_nodes=len(scan.missing_ids),
+        hole_node_refs=scan.holes,
     )
-    log.info(
-        "read %d road ways from %s (%d dropped as not roads, %d pieces skipped as too short, %d split at "
-        "nodes without location)", roads.count, path.name, dropped, skipped, split,
-    )
-    if missing_refs:
-        log.warning(
-            "OSM extract %s: %d of %d road ways reference %d node(s) the file does not hold (%d of %d node "
-            "references, %.2f%%: %d at a way's end, %d holes inside ways); those roads end short or are split there%s",
-            path.name, split, road_ways, len(missing_ids),
-            missing_refs, refs, 100.0 * missing_refs / refs, missing_refs - holes, holes,
-            "; the extract looks cut without complete ways (osmium extract --strategy complete_ways)" if not holes else "",
-        )
+    scan.log_summary(path, roads.count)
     return roads
-
-
-def _close_run(
-    run: int,
-    counts: list[int],
-    classes: list[int],
-    way_ids: list[int],
-    lon: list[float],
-    lat: list[float],
-    cls: int,
-    way_id: int,
-) -> int:
-    """End a run of located nodes: keep it as a piece if it has >= 2 points, else drop its point.
-
-    Returns the number of skipped pieces (0 or 1).
-    """
-    if run >= 2:
-        counts.append(run)
-        classes.append(cls)
-        way_ids.append(way_id)
-        return 0
-    if run == 1:
-        lon.pop()
-        lat.pop()
-        return 1
-    return 0
 
 
 @dataclass(frozen=True)
