@@ -199,12 +199,21 @@ class FramesConfig:
 DEFAULT_MAX_MISSING_NODE_FRACTION = 0.01
 
 
+#: ``[sd] osm_cache`` values; "auto" reads extracts of at least ``OSM_CACHE_AUTO_BYTES`` through the cache.
+OSM_CACHE_MODES = ("auto", "always", "never")
+OSM_CACHE_AUTO_BYTES = 16 << 20
+
+
 @dataclass(frozen=True)
 class SdConfig:
     """The SD vector and SD raster priors (OpenStreetMap).
 
-    Exactly one of ``osm`` (a local ``.osm.pbf`` / ``.osm`` / ``.osm.bz2``) or ``overpass`` (an Overpass
-    API endpoint URL, fetched and cached by ``priorkit fetch``). ``line_width_m``: drawn road thickness
+    Exactly one of ``osm`` (local ``.osm.pbf`` / ``.osm`` / ``.osm.bz2`` extracts: one path, or a list of
+    paths and globs; each log uses the one whose coverage holds all its windows) or ``overpass`` (an
+    Overpass API endpoint URL, fetched and cached by ``priorkit fetch``). ``osm_cache``: read an extract
+    through the tiled road cache in ``[cache] dir`` (``"always"``), directly (``"never"``), or through the
+    cache when it is at least :data:`OSM_CACHE_AUTO_BYTES` large (``"auto"``, the default); the priors are
+    the same either way, so it is not part of the config hash. ``line_width_m``: drawn road thickness
     in the SD raster, metres. ``antialias``: draw with anti-aliasing (off by default, so every drawn pixel
     has exactly its class colour). ``max_missing_node_fraction``: refuse an extract with more holes (node
     references inside road ways that the file has no node for) per road way-node reference than this
@@ -212,12 +221,13 @@ class SdConfig:
     its shards hold, so it is not part of the config hash.
     """
 
-    osm: Path | None = None
+    osm: tuple[Path, ...] | None = None
     overpass: str | None = None
     line_width_m: float = 1.5
     antialias: bool = False
     overpass_tile_deg: float = 0.1
     max_missing_node_fraction: float = DEFAULT_MAX_MISSING_NODE_FRACTION
+    osm_cache: str = "auto"
 
     def __post_init__(self) -> None:
         if (self.osm is None) == (self.overpass is None):
@@ -225,6 +235,12 @@ class SdConfig:
                 "[sd] needs exactly one of osm = \"path/to/extract.osm.pbf\" or "
                 "overpass = \"https://overpass-api.de/api/interpreter\""
             )
+        if isinstance(self.osm, (str, Path)):  # built in code with one path
+            object.__setattr__(self, "osm", (Path(self.osm),))
+        if self.osm is not None and not self.osm:
+            raise ConfigError("[sd] osm must name at least one extract")
+        if self.osm_cache not in OSM_CACHE_MODES:
+            raise ConfigError(f"[sd] osm_cache must be one of {', '.join(OSM_CACHE_MODES)}, got {self.osm_cache!r}")
         if not self.line_width_m > 0:
             raise ConfigError(f"[sd] line_width_m must be positive, got {self.line_width_m!r}")
         if not self.overpass_tile_deg > 0:
@@ -397,6 +413,9 @@ class RunConfig:
                     payload[section].pop(key, None)
         # Which files a run writes (Parquet, MCAP) is not what the priors are: a run may add a format.
         payload["output"].pop("format", None)
+        sd = payload.get("sd")
+        if isinstance(sd, dict) and isinstance(sd.get("osm"), list) and len(sd["osm"]) == 1:
+            sd["osm"] = sd["osm"][0]  # one extract hashes as it did when [sd] osm was one path
         sat = payload.get("satellite")
         if isinstance(sat, dict):
             sat["tiles"] = _relative_tiles(sat["tiles"], base)
@@ -406,7 +425,8 @@ class RunConfig:
 
 #: Settings that change how data is fetched, not the shards: left out of the config hash.
 _FETCH_ONLY = {
-    "sd": ("overpass_tile_deg", "max_missing_node_fraction"),  # the latter: whether a run may start
+    # max_missing_node_fraction: whether a run may start; osm_cache: how the same roads are read
+    "sd": ("overpass_tile_deg", "max_missing_node_fraction", "osm_cache"),
     "satellite": (
         "requests_per_second", "max_concurrency", "timeout_s", "max_retries", "max_tile_bytes", "max_wait_s",
         "refresh_not_found_after_days",
@@ -495,6 +515,9 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
         if name == "frames":
             table = dict(table)
             table["logs"] = _expand_logs(table.get("logs", []), base, where)
+        if name == "sd" and "osm" in table:
+            table = dict(table)
+            table["osm"] = [str(p) for p in _expand_paths(table["osm"], base, where, "[sd] osm", "extract")]
         if name == "satellite" and isinstance(table.get("tiles"), str):
             table = dict(table)
             table["tiles"] = _resolve_local_tiles(table["tiles"], base)
@@ -534,17 +557,22 @@ def _reject_secrets(table: dict[str, Any], section: str, where: str) -> None:
 
 
 def _expand_logs(entries: Any, base: Path, where: str) -> list[Path]:
+    return _expand_paths(entries, base, where, "[frames] logs", "file or folder")
+
+
+def _expand_paths(entries: Any, base: Path, where: str, key: str, what: str) -> list[Path]:
+    """A path, or a list of paths and globs, relative to ``base``: globs expanded (sorted), each must match."""
     if isinstance(entries, str):
         entries = [entries]
     if not isinstance(entries, list) or not all(isinstance(e, str) for e in entries):
-        raise ConfigError(f"{where}: [frames] logs must be a list of paths or globs")
+        raise ConfigError(f"{where}: {key} must be a path or a list of paths or globs")
     paths: list[Path] = []
     for entry in entries:
         pattern = entry if Path(entry).is_absolute() else str(base / entry)
         if glob.has_magic(pattern):
             matches = sorted(Path(p) for p in glob.glob(pattern))
             if not matches:
-                raise ConfigError(f"{where}: [frames] logs glob {entry!r} matches no file or folder")
+                raise ConfigError(f"{where}: {key} glob {entry!r} matches no {what}")
             paths.extend(matches)
         else:
             paths.append(Path(pattern))

@@ -17,7 +17,7 @@ def test_demo_config_loads_with_paths_relative_to_the_file():
     assert cfg.window == EgoWindow()
     assert cfg.frames.source == "av2" and cfg.frames.effective_rate_hz == 10.0
     assert cfg.frames.logs[0] == (ROOT / "examples/pittsburgh/data/adcf7d18-0510-35b0-a2fa-b4cea13a6d76").resolve()
-    assert cfg.sd.osm.exists() and cfg.hd is not None and cfg.hd.perturb is None and cfg.satellite is None
+    assert cfg.sd.osm[0].exists() and cfg.hd is not None and cfg.hd.perturb is None and cfg.satellite is None
     assert cfg.output.frames_per_shard == 100
 
 

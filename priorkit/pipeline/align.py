@@ -8,7 +8,8 @@ from priorkit.config import RunConfig
 from priorkit.errors import ConfigError, PriorkitError
 from priorkit.pipeline.frames import iter_log_frames
 from priorkit.sources.hd_loader import load_hd_map
-from priorkit.sources.osm_log import osm_roads_for_log, projected_roads
+from priorkit.align import GATE_START_M
+from priorkit.sources.osm_log import ROADS_PAD_M, osm_roads_for_log, points_bbox_lonlat, projected_roads
 
 __all__ = ["align"]
 
@@ -38,7 +39,9 @@ def align(config: RunConfig) -> list[dict[str, Any]]:
                     "(Argoverse 2 or nuScenes logs)",
                 })
                 continue
-            roads, reason = osm_roads_for_log(config, frames)
+            # The roads the estimate can match: near the map's roads, not only the log's windows.
+            near = points_bbox_lonlat(frames.crs, hd_map.road_coords, 2 * GATE_START_M + ROADS_PAD_M) if hd_map.road_coords.shape[0] else None
+            roads, reason = osm_roads_for_log(config, frames, near)
             if roads is None:
                 results.append({"log_id": frames.log_id, "error": f"no OSM roads: {reason}"})
                 continue

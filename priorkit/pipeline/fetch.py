@@ -67,7 +67,8 @@ def fetch(
                 )
                 entry["osm"] = {"endpoint": config.sd.overpass, "bbox_lonlat": list(bbox), "file": path.name}
             elif config.sd is not None and config.sd.osm is not None:
-                entry["osm"] = {"file": config.sd.osm.name, "local": True}  # read by extract as it is
+                names = [p.name for p in config.sd.osm]  # read by extract as they are
+                entry["osm"] = {"file": names[0] if len(names) == 1 else names, "local": True}
             if config.satellite is None:
                 entry["satellite"] = {"reason": "not configured"}
             else:

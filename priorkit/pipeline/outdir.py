@@ -67,7 +67,7 @@ def fingerprint(path: Path) -> str:
 def run_inputs(config: RunConfig) -> dict[str, str]:
     """Fingerprints of the run-level input files (a local OSM extract)."""
     if config.sd is not None and config.sd.osm is not None:
-        return {f"osm:{config.sd.osm.name}": fingerprint(config.sd.osm)}
+        return {f"osm:{p.name}" if i == 0 else f"osm{i}:{p.name}": fingerprint(p) for i, p in enumerate(config.sd.osm)}
     return {}
 
 

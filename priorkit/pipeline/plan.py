@@ -12,7 +12,7 @@ from priorkit.pipeline.frames import iter_log_frames, lane_sets, log_bbox_lonlat
 from priorkit.priors.base import NOT_CONFIGURED
 from priorkit.priors.sd_vector import sd_coverage
 from priorkit.sources.hd_loader import load_hd_map
-from priorkit.sources.osm_log import osm_roads_for_log
+from priorkit.sources.osm_log import OsmCoverageError, osm_roads_for_log
 
 __all__ = ["plan"]
 
@@ -64,11 +64,18 @@ def plan(config: RunConfig) -> list[dict[str, Any]]:
                     bbox = log_bbox_lonlat(frames, config.window)
                     path = overpass_osm_path(config.sd.overpass, bbox, config.cache.dir, config.sd.overpass_tile_deg)
                     sd.update({"overpass": config.sd.overpass, "cached": path.exists(), "cache_file": path.name})
-                roads, reason = osm_roads_for_log(config, frames)
+                try:
+                    roads, reason = osm_roads_for_log(config, frames)
+                except OsmCoverageError as exc:  # no extract holds the log, or two differ: the rest still plans
+                    roads, reason = None, None
+                    sd["error"] = str(exc)
                 if roads is not None:
                     covered = sd_coverage(roads.bounds_lonlat, config.window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
-                    sd.update({"osm": roads.path.name, "ways": roads.count, "frames_in_coverage": int(covered.sum())})
-                else:
+                    sd.update({
+                        "osm": roads.path.name, "ways": roads.describe()["ways"], "ways_near_log": roads.count,
+                        "frames_in_coverage": int(covered.sum()),
+                    })
+                elif reason is not None:
                     sd["reason"] = reason
                 entry["sd"] = sd
             if config.hd is None:

@@ -32,7 +32,7 @@ from priorkit.pipeline.outdir import (
 from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, result_from_row, set_local_writer
 from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_stem
 from priorkit.sources.logs import LogFrames
-from priorkit.sources.osm import read_osm_roads
+from priorkit.sources.osm_log import open_extracts
 from priorkit.storage import LOCK_NAME, OutputLock
 
 __all__ = ["extract", "ExtractReport"]
@@ -120,8 +120,8 @@ def extract(
     if executor not in ("local", "ray"):
         raise ConfigError(f"executor must be \"local\" or \"ray\", got {executor!r}")
     if config.sd is not None and config.sd.osm is not None:
-        # A missing or broken extract fails the run once, up front.
-        read_osm_roads(config.sd.osm, config.sd.max_missing_node_fraction)
+        # A missing or broken extract fails the run once, up front (and road caches are built once, here).
+        open_extracts(config)
     created = not out_dir.exists()
     ensure_out_dir(out_dir)
     try:

@@ -92,7 +92,7 @@ def _demo_config_with(tmp_path: Path, osm: Path, max_fraction: float | None = No
 def test_extract_and_plan_refuse_a_broken_extract(tmp_path):
     broken = bad.write_osm_without_nodes(bad.PITTSBURGH_OSM, tmp_path / "pittsburgh-holes.osm.pbf")
     config = load_config(_demo_config_with(tmp_path, broken))
-    assert config.sd.osm == broken
+    assert config.sd.osm == (broken,)
     with pytest.raises(OsmError, match=r"pittsburgh-holes.osm.pbf looks broken: 10,433 of the 108,866"):
         priorkit.extract(config, tmp_path / "out")
     assert not any((tmp_path / "out").glob("*.parquet"))
