@@ -26,7 +26,7 @@ from priorkit.geometry.projection import LogCRS
 from priorkit.priors.base import Absent, LastAnswer, LogContext, Pose, Prior, VectorPrior
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import RoadNetwork
-from priorkit.sources.osm_log import osm_roads_for_log, projected_roads
+from priorkit.sources.osm_log import osm_roads_for_log, projected_roads, windows_surely_inside
 
 __all__ = [
     "EgoSegments",
@@ -248,7 +248,10 @@ class SdSource:
             return cls(frames, window, None, reason, np.zeros(n, bool), np.zeros(n + 1, np.int64), empty,
                        {"kind": "absent", "reason": reason})
         network = projected_roads(roads, frames.crs)
-        covered = sd_coverage(roads.bounds_lonlat, window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
+        if windows_surely_inside(roads.bounds_lonlat, frames, window):  # no inverse projection needed
+            covered = np.ones(n, dtype=bool)
+        else:
+            covered = sd_coverage(roads.bounds_lonlat, window, frames.crs, frames.x_m, frames.y_m, frames.yaw_rad)
         if not covered.any():
             log.warning(
                 "log %s: none of its %d frames lies inside the OSM extract %s (bounds %s); its SD priors are "

@@ -51,6 +51,8 @@ __all__ = [
     "open_extracts",
     "choose_extract",
     "points_bbox_lonlat",
+    "degree_box",
+    "windows_surely_inside",
     "Extract",
     "OsmCoverageError",
     "OSM_NOT_FETCHED",
@@ -90,12 +92,40 @@ def log_bbox_lonlat(frames: "LogFrames", window: EgoWindow) -> tuple[float, floa
     return _bbox(frames, window.half_diagonal_m)
 
 
+#: Metres per degree of latitude, at least (110,574 m at the equator, 111,694 m at the poles).
+_M_PER_DEG_LAT = 110_574.0
+#: How much larger than the grid distance a true distance may be, with room to spare: a projected CRS's
+#: scale factor is within a few per cent of 1 wherever a log's CRS is used (UTM: 0.9996 to ~1.001).
+_SCALE_SLACK = 1.5
+
+
+def degree_box(frames: "LogFrames", radius_m: float) -> tuple[float, float, float, float]:
+    """A (min_lon, min_lat, max_lon, max_lat) box that surely holds every point within ``radius_m`` (grid
+    metres) of an ego position, from the frames' own WGS84 positions: no inverse projection, so no pyproj
+    transformer to build for a new CRS. It is larger than the exact box (by :data:`_SCALE_SLACK` and the
+    degree's smallest length), which only ever adds road pieces or turns a quick check into the exact one.
+    """
+    r = radius_m * _SCALE_SLACK
+    lat, lon = np.asarray(frames.lat_deg, float), np.asarray(frames.lon_deg, float)
+    dlat = r / _M_PER_DEG_LAT
+    lat_lo, lat_hi = float(lat.min()) - dlat, float(lat.max()) + dlat
+    cos_min = max(math.cos(math.radians(min(89.0, max(abs(lat_lo), abs(lat_hi))))), 1e-3)
+    dlon = r / (_M_PER_DEG_LAT * cos_min)
+    return (float(lon.min()) - dlon, lat_lo, float(lon.max()) + dlon, lat_hi)
+
+
 def roads_bbox_lonlat(frames: "LogFrames", window: EgoWindow, line_width_m: float) -> tuple[float, float, float, float]:
-    """The box of the roads a log's SD priors can see: every window grown by the SD query's margin (half a
-    line width and a pixel) and :data:`ROADS_PAD_M`."""
+    """A box that holds the roads a log's SD priors can see: every window grown by the SD query's margin
+    (half a line width and a pixel) and :data:`ROADS_PAD_M` (:func:`degree_box`)."""
     margin = line_width_m / 2.0 + window.resolution_m
     r = math.hypot(window.half_length_m + margin, window.half_width_m + margin) + ROADS_PAD_M
-    return _bbox(frames, r)
+    return degree_box(frames, r)
+
+
+def windows_surely_inside(bounds_lonlat: tuple[float, ...], frames: "LogFrames", window: EgoWindow) -> bool:
+    """True where every window of the log certainly lies inside ``bounds_lonlat`` (a sufficient test from
+    :func:`degree_box`; False means "check exactly", not "outside")."""
+    return _contains(bounds_lonlat, degree_box(frames, window.half_diagonal_m))
 
 
 def _contains(outer: tuple[float, ...], inner: tuple[float, ...]) -> bool:
@@ -218,8 +248,17 @@ def choose_extract(
     extracts = [open_extract(p, sd, config.cache.dir) for p in sd.osm]
     if len(extracts) == 1:
         return extracts[0], extracts[0].roads_near(near)
-    box = log_bbox_lonlat(frames, config.window)
-    covering = [e for e in extracts if _contains(e.bounds_lonlat, box)]
+    box = None
+
+    def holds(e: Extract) -> bool:
+        nonlocal box
+        if windows_surely_inside(e.bounds_lonlat, frames, config.window):
+            return True
+        box = box or log_bbox_lonlat(frames, config.window)
+        return _contains(e.bounds_lonlat, box)
+
+    covering = [e for e in extracts if holds(e)]
+    box = box or log_bbox_lonlat(frames, config.window)
     listed = "; ".join(_describe_bounds(e) for e in extracts)
     if not covering:
         partial = [e.path.name for e in extracts if _meets(e.bounds_lonlat, box)]
