@@ -68,7 +68,7 @@ CACHE_FORMAT_VERSION = 1
 TILE_ZOOM = 12
 
 #: Way pieces per streamed batch: the build's memory is about this many pieces, whatever the extract.
-BATCH_PIECES = 50_000
+BATCH_PIECES = 20_000
 
 #: Extracts at least this large get a disk-backed node-location index (``sparse_file_array``), and at
 #: least :data:`DENSE_INDEX_BYTES` a ``dense_file_array`` (the planet); smaller ones pyosmium's
@@ -78,6 +78,9 @@ DENSE_INDEX_BYTES = 8 << 30
 
 #: The most vertices of loaded tiles a process keeps (about 16 bytes each), least recently used dropped.
 MAX_CACHED_VERTICES = 8_000_000
+
+#: Files the tile writer keeps open (each holds its unfinished row group in memory).
+MAX_OPEN_FILES = 64
 
 _FINGERPRINT_SPAN = 1 << 20
 
@@ -273,7 +276,7 @@ def _build(path: Path, work: Path) -> dict[str, Any]:
             partitioning=_PARTITIONING,
             basename_template="part-{i}.parquet",
             max_partitions=1 << 24,
-            max_open_files=256,
+            max_open_files=MAX_OPEN_FILES,
             existing_data_behavior="error",
             file_options=ds.ParquetFileFormat().make_write_options(compression="zstd"),
             use_threads=False,  # rows keep their order within a tile
