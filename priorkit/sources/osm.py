@@ -1,9 +1,12 @@
-"""OpenStreetMap roads: read an extract once (pyosmium), project it once per log CRS, index it once.
+"""OpenStreetMap roads: read an extract once (pyosmium), project and index the part a log needs.
 
 :func:`read_osm_roads` parses the highway ways of a ``.osm.pbf`` / ``.osm`` / ``.osm.bz2`` file into WGS84
-arrays (coordinates + offsets, the GeoArrow layout) with their SD class. :func:`project_roads` moves
-them into a log's metric CRS and builds a :class:`RoadNetwork`: a segment table and a shapely STRtree over
-short chunks of consecutive segments, so a frame's work is one index query and a clip.
+arrays (coordinates + offsets, the GeoArrow layout) with their SD class; :class:`RoadScan` is the one
+definition of how a streamed way becomes pieces, classes and missing-node counts, shared with the tiled
+cache (:mod:`priorkit.sources.osm_cache`). :func:`roads_in_bbox` keeps the pieces near a log, whole and in
+order. :func:`project_roads` moves them into a log's metric CRS and builds a :class:`RoadNetwork`: a
+segment table and a shapely STRtree over short chunks of consecutive segments, so a frame's work is one
+index query and a clip.
 
 Road ways whose nodes the file lacks are counted (:attr:`OsmRoads.missing_node_refs`) and reported with a
 WARNING. A missing run at a way's end is what an extract cut without complete ways leaves at its edge

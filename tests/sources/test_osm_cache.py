@@ -105,8 +105,9 @@ def test_the_demo_sd_priors_from_the_cache_of_a_merged_extract_are_those_of_the_
     city = load_config(_demo(tmp_path, '"data/pittsburgh.osm.pbf"'.replace("data/", f"{DATA}/"), '\nosm_cache = "never"', "city.toml"))
     big = load_config(_demo(tmp_path, f'"{merged}"', '\nosm_cache = "always"', "merged.toml"))
     a = priorkit.extract(city, tmp_path / "city")
-    b = priorkit.extract(big, tmp_path / "merged")
-    assert a.ok and b.ok and list((tmp_path / "cache").glob("osm/roads/*/meta.json"))
+    b = priorkit.extract(big, tmp_path / "merged", workers=2)  # the cache is built once, before the workers fork
+    assert a.ok and b.ok and len(list((tmp_path / "cache").glob("osm/roads/*/meta.json"))) == 1
+    assert not list((tmp_path / "cache").glob("osm/roads/.tmp-*"))
     ta = pq.read_table(tmp_path / "city").sort_by("timestamp_ns")
     tb = pq.read_table(tmp_path / "merged").sort_by("timestamp_ns")
     sd_columns = [c for c in ta.column_names if c.startswith("sd")]
@@ -291,3 +292,34 @@ def test_auto_reads_small_extracts_directly_and_large_ones_through_the_cache(tmp
     assert open_extract(KOUVOLA, sd, tmp_path).roads is not None and not (tmp_path / "osm").exists()
     monkeypatch.setattr(osm_log, "OSM_CACHE_AUTO_BYTES", KOUVOLA.stat().st_size)
     assert open_extract(KOUVOLA, sd, tmp_path).cache is not None
+
+
+@pytest.mark.parametrize("source", ["demo", "gps", "utm-edge"])
+def test_the_degree_box_holds_the_exact_box_of_every_window(source):
+    """The conservative box from the frames' own WGS84 fixes holds the exact box (pyproj's inverse of every
+    window corner), so the quick coverage test never calls a window inside that is not."""
+    from priorkit.geometry.projection import LogCRS, utm_epsg
+    from priorkit.priors.sd_vector import window_corners_world
+
+    config = load_config(DEMO if source != "gps" else ROOT / "examples/pittsburgh/gps.toml")
+    frames = next(iter(priorkit.pipeline.frames.iter_log_frames(config)))
+    if source == "utm-edge":  # the demo drive moved 4.4 degrees west: 3.4 degrees off UTM 17's central meridian
+        crs = LogCRS(name="utm-edge", crs=utm_epsg(17))
+        lon0 = frames.lon_deg - 4.4
+        x, y = crs.to_metric(lon0, frames.lat_deg)
+        frames = dataclasses.replace(frames, crs=crs, x_m=x, y_m=y, lon_deg=lon0)
+    w = config.window
+    corners = window_corners_world(w, frames.x_m, frames.y_m, frames.yaw_rad)
+    lon, lat = frames.crs.to_lonlat(corners[..., 0], corners[..., 1])
+    box = osm_log.degree_box(frames, w.half_diagonal_m)
+    assert box[0] < lon.min() and box[1] < lat.min() and lon.max() < box[2] and lat.max() < box[3]
+    assert osm_log._contains(box, osm_log.log_bbox_lonlat(frames, w))
+    # Not wastefully large: within twice the exact box's margin.
+    exact = osm_log.log_bbox_lonlat(frames, w)
+    assert (exact[1] - box[1]) < 2 * w.half_diagonal_m / 110_574
+    # The quick test says inside for the demo inside Pittsburgh, and "check exactly" for a box at its edge.
+    city = _read(PITTSBURGH).bounds_lonlat
+    if source != "utm-edge":
+        assert osm_log.windows_surely_inside(city, frames, w)
+        edge = (city[0], city[1], city[2], float(frames.lat_deg.max()))
+        assert not osm_log.windows_surely_inside(edge, frames, w)
