@@ -57,6 +57,7 @@ __all__ = [
     "extract_fingerprint",
     "cache_folder",
     "tiles_of_bbox",
+    "tiles_of_boxes",
 ]
 
 log = logging.getLogger(__name__)
@@ -145,6 +146,16 @@ def tiles_of_bbox(bbox_lonlat: tuple[float, float, float, float], zoom: int = TI
     x0, y1 = _tile_xy(np.array([min_lon]), np.array([min_lat]), zoom)
     x1, y0 = _tile_xy(np.array([max_lon]), np.array([max_lat]), zoom)
     return [(x, y) for x in range(int(x0[0]), int(x1[0]) + 1) for y in range(int(y0[0]), int(y1[0]) + 1)]
+
+
+def tiles_of_boxes(boxes_lonlat: np.ndarray, zoom: int = TILE_ZOOM) -> set[tuple[int, int]]:
+    """Every tile (x, y) that one of the boxes [F, 4] (min_lon, min_lat, max_lon, max_lat) touches."""
+    x0, y1 = _tile_xy(boxes_lonlat[:, 0], boxes_lonlat[:, 1], zoom)
+    x1, y0 = _tile_xy(boxes_lonlat[:, 2], boxes_lonlat[:, 3], zoom)
+    out: set[tuple[int, int]] = set()
+    for a, b, c, d in set(zip(x0.tolist(), x1.tolist(), y0.tolist(), y1.tolist())):
+        out.update((x, y) for x in range(a, b + 1) for y in range(c, d + 1))
+    return out
 
 
 def _piece_tiles(lon: np.ndarray, lat: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -418,14 +429,19 @@ class RoadCache:
         b = self.meta["bounds_lonlat"]
         return (float(b[0]), float(b[1]), float(b[2]), float(b[3]))
 
-    def roads(self, bbox_lonlat: tuple[float, float, float, float] | None) -> OsmRoads:
-        """The way pieces in the tiles a box touches (None: no piece), deduped and in the extract's order,
-        with the whole extract's coverage and counts.
+    def roads(
+        self, bbox_lonlat: tuple[float, float, float, float] | None, tiles: "set[tuple[int, int]] | None" = None
+    ) -> OsmRoads:
+        """The way pieces in the tiles a box touches (None: no piece), or in ``tiles`` where given, deduped
+        and in the extract's order, with the whole extract's coverage and counts.
 
         Raises:
             OsmError: a tile file is missing or fails its sha256 (the message names it).
         """
-        wanted = [t for t in tiles_of_bbox(bbox_lonlat)] if bbox_lonlat is not None else []
+        if tiles is not None:
+            wanted = sorted(tiles)
+        else:
+            wanted = list(tiles_of_bbox(bbox_lonlat)) if bbox_lonlat is not None else []
         loaded = [self._tile(t) for t in wanted if t in self.tiles]
         if loaded:
             piece = np.concatenate([t.piece for t in loaded])

@@ -99,6 +99,16 @@ _M_PER_DEG_LAT = 110_574.0
 _SCALE_SLACK = 1.5
 
 
+def degree_boxes(frames: "LogFrames", radius_m: float) -> np.ndarray:
+    """:func:`degree_box` of every frame on its own: [F, 4] (min_lon, min_lat, max_lon, max_lat)."""
+    r = radius_m * _SCALE_SLACK
+    lat, lon = np.asarray(frames.lat_deg, float), np.asarray(frames.lon_deg, float)
+    dlat = r / _M_PER_DEG_LAT
+    cos_min = np.maximum(np.cos(np.radians(np.minimum(89.0, np.abs(lat) + dlat))), 1e-3)
+    dlon = r / (_M_PER_DEG_LAT * cos_min)
+    return np.column_stack([lon - dlon, lat - dlat, lon + dlon, lat + dlat])
+
+
 def degree_box(frames: "LogFrames", radius_m: float) -> tuple[float, float, float, float]:
     """A (min_lon, min_lat, max_lon, max_lat) box that surely holds every point within ``radius_m`` (grid
     metres) of an ego position, from the frames' own WGS84 positions: no inverse projection, so no pyproj
@@ -117,9 +127,12 @@ def degree_box(frames: "LogFrames", radius_m: float) -> tuple[float, float, floa
 def roads_bbox_lonlat(frames: "LogFrames", window: EgoWindow, line_width_m: float) -> tuple[float, float, float, float]:
     """A box that holds the roads a log's SD priors can see: every window grown by the SD query's margin
     (half a line width and a pixel) and :data:`ROADS_PAD_M` (:func:`degree_box`)."""
+    return degree_box(frames, _roads_radius_m(window, line_width_m))
+
+
+def _roads_radius_m(window: EgoWindow, line_width_m: float) -> float:
     margin = line_width_m / 2.0 + window.resolution_m
-    r = math.hypot(window.half_length_m + margin, window.half_width_m + margin) + ROADS_PAD_M
-    return degree_box(frames, r)
+    return math.hypot(window.half_length_m + margin, window.half_width_m + margin) + ROADS_PAD_M
 
 
 def windows_surely_inside(bounds_lonlat: tuple[float, ...], frames: "LogFrames", window: EgoWindow) -> bool:
@@ -146,10 +159,17 @@ class Extract:
     roads: OsmRoads | None = None  # read directly
     cache: "RoadCache | None" = None  # read through the tiled cache
 
-    def roads_near(self, bbox_lonlat: tuple[float, float, float, float]) -> OsmRoads:
-        """The way pieces whose box meets ``bbox_lonlat``, in the extract's order, with its counts."""
+    def roads_near(
+        self, bbox_lonlat: tuple[float, float, float, float], boxes_lonlat: np.ndarray | None = None
+    ) -> OsmRoads:
+        """The way pieces whose box meets ``bbox_lonlat``, in the extract's order, with its counts. From
+        the cache, only the tiles that ``boxes_lonlat`` [F, 4] (each window's box, inside ``bbox_lonlat``)
+        touch are loaded where given: a long drive loads its corridor, not its bounding rectangle."""
         if self.cache is not None:
-            return roads_in_bbox(self.cache.roads(bbox_lonlat), bbox_lonlat)
+            from priorkit.sources.osm_cache import tiles_of_boxes
+
+            tiles = tiles_of_boxes(boxes_lonlat) if boxes_lonlat is not None else None
+            return roads_in_bbox(self.cache.roads(bbox_lonlat, tiles), bbox_lonlat)
         assert self.roads is not None
         return roads_in_bbox(self.roads, bbox_lonlat)
 
@@ -244,10 +264,13 @@ def choose_extract(
     """
     sd = config.sd
     assert sd is not None and sd.osm is not None
-    near = near if near is not None else roads_bbox_lonlat(frames, config.window, sd.line_width_m)
+    boxes = None
+    if near is None:
+        near = roads_bbox_lonlat(frames, config.window, sd.line_width_m)
+        boxes = degree_boxes(frames, _roads_radius_m(config.window, sd.line_width_m))
     extracts = [open_extract(p, sd, config.cache.dir) for p in sd.osm]
     if len(extracts) == 1:
-        return extracts[0], extracts[0].roads_near(near)
+        return extracts[0], extracts[0].roads_near(near, boxes)
     box = None
 
     def holds(e: Extract) -> bool:
@@ -271,9 +294,9 @@ def choose_extract(
             "it spans (osmium merge)"
         )
     chosen = covering[0]
-    roads = chosen.roads_near(near)
+    roads = chosen.roads_near(near, boxes)
     for other in covering[1:]:
-        if not _same_roads(roads, other.roads_near(near)):
+        if not _same_roads(roads, other.roads_near(near, boxes)):
             raise OsmCoverageError(
                 f"log {frames.log_id}: [sd] osm extracts {chosen.path.name} and {other.path.name} both hold all "
                 f"its windows (box {list(box)}) but their roads there differ (another date or filter?); list only "

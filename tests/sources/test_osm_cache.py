@@ -323,3 +323,22 @@ def test_the_degree_box_holds_the_exact_box_of_every_window(source):
         assert osm_log.windows_surely_inside(city, frames, w)
         edge = (city[0], city[1], city[2], float(frames.lat_deg.max()))
         assert not osm_log.windows_surely_inside(edge, frames, w)
+
+
+def test_tiles_follow_the_slippy_map_formula_and_a_drive_loads_its_corridor():
+    import math
+
+    def slippy(lon, lat, z):  # the OSM wiki's formula, independently
+        n = 2**z
+        return int((lon + 180.0) / 360.0 * n), int((1.0 - math.asinh(math.tan(math.radians(lat))) / math.pi) / 2.0 * n)
+
+    for lon, lat in ((-80.0, 40.44), (26.95, 60.53), (-122.3, 37.807), (179.99, -85.0), (-180.0, 0.0)):
+        assert osm_cache.tiles_of_bbox((lon, lat, lon, lat)) == [slippy(lon, lat, osm_cache.TILE_ZOOM)]
+    assert slippy(-80.0, 40.44, 12) == (1137, 1544)  # by hand: asinh(tan 40.44°) = 0.7717, (1 - 0.7717 / pi) / 2 * 4096 = 1544.9
+    # A diagonal drive over 2 x 2 degrees: its windows' tiles, far fewer than its bounding rectangle's.
+    t = np.linspace(0.0, 2.0, 2000)
+    boxes = np.column_stack([-80.0 + t - 1e-3, 40.0 + t - 1e-3, -80.0 + t + 1e-3, 40.0 + t + 1e-3])
+    corridor = osm_cache.tiles_of_boxes(boxes)
+    rectangle = set(osm_cache.tiles_of_bbox((-80.001, 39.999, -77.999, 42.001)))
+    assert corridor < rectangle and len(corridor) < len(rectangle) / 10
+    assert all(set(osm_cache.tiles_of_bbox(tuple(b))) <= corridor for b in boxes[::97])
