@@ -517,7 +517,7 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
             table["logs"] = _expand_logs(table.get("logs", []), base, where)
         if name == "sd" and "osm" in table:
             table = dict(table)
-            table["osm"] = [str(p) for p in _expand_paths(table["osm"], base, where, "[sd] osm", "extract")]
+            table["osm"] = _expand_osm(table["osm"], base, where)
         if name == "satellite" and isinstance(table.get("tiles"), str):
             table = dict(table)
             table["tiles"] = _resolve_local_tiles(table["tiles"], base)
@@ -557,25 +557,36 @@ def _reject_secrets(table: dict[str, Any], section: str, where: str) -> None:
 
 
 def _expand_logs(entries: Any, base: Path, where: str) -> list[Path]:
-    return _expand_paths(entries, base, where, "[frames] logs", "file or folder")
-
-
-def _expand_paths(entries: Any, base: Path, where: str, key: str, what: str) -> list[Path]:
-    """A path, or a list of paths and globs, relative to ``base``: globs expanded (sorted), each must match."""
     if isinstance(entries, str):
         entries = [entries]
     if not isinstance(entries, list) or not all(isinstance(e, str) for e in entries):
-        raise ConfigError(f"{where}: {key} must be a path or a list of paths or globs")
+        raise ConfigError(f"{where}: [frames] logs must be a list of paths or globs")
     paths: list[Path] = []
     for entry in entries:
         pattern = entry if Path(entry).is_absolute() else str(base / entry)
         if glob.has_magic(pattern):
             matches = sorted(Path(p) for p in glob.glob(pattern))
             if not matches:
-                raise ConfigError(f"{where}: {key} glob {entry!r} matches no {what}")
+                raise ConfigError(f"{where}: [frames] logs glob {entry!r} matches no file or folder")
             paths.extend(matches)
         else:
             paths.append(Path(pattern))
+    return paths
+
+
+def _expand_osm(entries: Any, base: Path, where: str) -> list[str]:
+    """``[sd] osm``: a path, or a list of paths and globs (relative to ``base``; globs sorted, each must match)."""
+    if isinstance(entries, str):
+        entries = [entries]
+    if not isinstance(entries, list) or not entries or not all(isinstance(e, str) for e in entries):
+        raise ConfigError(f"{where}: [sd] osm must be a path or a non-empty list of paths or globs")
+    paths: list[str] = []
+    for entry in entries:
+        pattern = entry if Path(entry).is_absolute() else str(base / entry)
+        matches = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
+        if not matches:
+            raise ConfigError(f"{where}: [sd] osm glob {entry!r} matches no extract")
+        paths.extend(matches)
     return paths
 
 
