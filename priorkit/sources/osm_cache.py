@@ -399,7 +399,11 @@ def ensure_road_cache(path: str | Path, cache_dir: str | Path) -> "RoadCache":
                     "OSM road cache of %s: %d way pieces in %d tiles, built in %.1f s",
                     path.name, meta["pieces"], len(meta["tiles"]), meta["build_s"],
                 )
-    return RoadCache(path=path, folder=folder, meta=meta, tiles=frozenset(tuple(t) for t in meta["tiles"]))
+    files: dict[tuple[int, int], list[str]] = {}
+    for name in sorted(meta["files"]):
+        parts = name.split("/")
+        files.setdefault((int(parts[1]), int(parts[2])), []).append(name)
+    return RoadCache(path=path, folder=folder, meta=meta, tiles=frozenset(tuple(t) for t in meta["tiles"]), files=files)
 
 
 @dataclass(frozen=True)
@@ -423,6 +427,7 @@ class RoadCache:
     folder: Path
     meta: dict[str, Any]
     tiles: frozenset[tuple[int, int]]
+    files: dict[tuple[int, int], list[str]]  # each tile's files (relative to ``folder``)
 
     @property
     def bounds_lonlat(self) -> tuple[float, float, float, float]:
@@ -486,7 +491,7 @@ class RoadCache:
             _TILES.move_to_end(key)
             return hit
         prefix = f"tiles/{tile[0]}/{tile[1]}/"
-        names = sorted(n for n in self.meta["files"] if n.startswith(prefix))
+        names = self.files.get(tile, [])
         tables = []
         for name in names:
             file = self.folder / name

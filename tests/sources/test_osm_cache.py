@@ -342,3 +342,11 @@ def test_tiles_follow_the_slippy_map_formula_and_a_drive_loads_its_corridor():
     rectangle = set(osm_cache.tiles_of_bbox((-80.001, 39.999, -77.999, 42.001)))
     assert corridor < rectangle and len(corridor) < len(rectangle) / 10
     assert all(set(osm_cache.tiles_of_bbox(tuple(b))) <= corridor for b in boxes[::97])
+
+
+def test_a_truncated_extract_fails_the_build_and_leaves_no_cache(tmp_path):
+    cut = tmp_path / "pittsburgh-cut.osm.pbf"
+    cut.write_bytes(PITTSBURGH.read_bytes()[: PITTSBURGH.stat().st_size // 2])
+    with pytest.raises(OsmError, match="pittsburgh-cut.osm.pbf cannot be read .*truncated"):
+        ensure_road_cache(cut, tmp_path / "cache")
+    assert [p.name for p in (tmp_path / "cache/osm/roads").iterdir() if p.is_dir()] == []
