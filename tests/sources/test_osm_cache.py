@@ -25,7 +25,7 @@ import priorkit.pipeline.frames
 from priorkit.config import SdConfig, load_config
 from priorkit.errors import ConfigError, OsmError
 from priorkit.sources import osm_cache, osm_log
-from priorkit.sources.osm import _read, project_roads, roads_in_bbox
+from priorkit.sources.osm import _read, piece_bounds, project_roads, roads_in_bbox
 from priorkit.sources.osm_cache import cache_folder, ensure_road_cache
 from priorkit.sources.osm_log import OsmCoverageError, choose_extract, open_extract, roads_bbox_lonlat
 
@@ -94,7 +94,7 @@ def test_a_piece_across_tiles_is_found_from_either_and_loaded_once(tmp_path):
     rows = sum(pq.read_metadata(cache.folder / f).num_rows for f in cache.meta["files"])
     assert rows > direct.count  # pieces that cross a tile edge are in both tiles
     # Every piece's own box finds it (a segment that crosses tiles is in every tile its box touches).
-    b = osm_log.roads_in_bbox.__globals__["piece_bounds"](direct)
+    b = piece_bounds(direct)
     for i in np.random.default_rng(0).choice(direct.count, 200, replace=False).tolist():
         got = cache.roads(tuple(b[i]))
         assert direct.way_id[i] in got.way_id
