@@ -20,13 +20,14 @@ from priorkit.errors import ConfigError, ShardError
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import (
     LEGACY_MANIFEST_NAME,
-    MANIFEST_NAME,
+        MANIFEST_NAME,
     Manifest,
     ShardEntry,
     incomplete_reasons,
     load_manifest,
-    shard_stem,
+    shard_file_name,
 )
+from priorkit.storage import Location, location
 from priorkit.shards.schema import SCHEMA_VERSION
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm_log import OSM_NOT_FETCHED
@@ -86,51 +87,50 @@ def log_inputs(frames: LogFrames) -> dict[str, str]:
     return {f.name: fingerprint(f) for f in files}
 
 
-def ensure_out_dir(out_dir: Path) -> None:
-    """Create the output folder (and its parents).
+def ensure_out_dir(out_dir: "Path | str | Location") -> None:
+    """Create the output folder (and its parents); on an object store check that the bucket exists.
 
     Raises:
-        ConfigError: ``out_dir`` (or a folder above it) is a file, or it cannot be created.
+        ConfigError: ``out_dir`` (or a folder above it) is a file, it cannot be created, or its bucket
+            does not exist.
     """
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError(f"--out {out_dir} is a file; pass a folder (it is created if missing)")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        raise ConfigError(f"--out {out_dir} lies under a file; pass a folder path (it is created if missing)") from None
-    except OSError as exc:
-        raise ConfigError(f"--out {out_dir} cannot be created ({exc.strerror}); pass a folder you can write") from None
+    location(out_dir).ensure()
 
 
-def prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manifest:
+def prepare_out_dir(out_dir: "Path | str | Location", config: RunConfig, overwrite: bool) -> Manifest:
     """The manifest this run continues (or a fresh one), the folder cleaned of temporary leftovers.
 
     Raises:
         ConfigError: the folder holds shards of another config, version or input files (without
             ``overwrite``).
     """
-    ensure_out_dir(out_dir)
+    out = location(out_dir)
+    out.ensure()
     fresh = Manifest(
         config_hash=config.config_hash(),
         priorkit_version=priorkit.__version__,
         schema_version=SCHEMA_VERSION,
         inputs=run_inputs(config),
     )
-    for tmp in out_dir.glob(".*.tmp-*"):
-        tmp.unlink()  # leftovers of a killed run (this run holds the lock: no other is writing)
-    if not (out_dir / MANIFEST_NAME).exists() and not (out_dir / LEGACY_MANIFEST_NAME).exists():
+    if out.is_local:
+        root = out.local_path
+        for tmp in [*root.glob(".*.tmp-*"), *root.glob("_mcap/.*.tmp-*")]:
+            tmp.unlink()  # leftovers of a killed run (this run holds the lock: no other is writing)
+    # (an object store has no temporary objects: a shard is uploaded once under its final key)
+    out_dir = out.display()
+    if not out.exists(MANIFEST_NAME) and not out.exists(LEGACY_MANIFEST_NAME):
         return fresh
     if overwrite:
         try:
-            old_names = list(load_manifest(out_dir).shards)
+            old_names = list(_load(out).shards)
         except ShardError:
             log.warning("%s: the old manifest is unreadable; its shards are replaced as they are rewritten", out_dir)
             old_names = []
         for name in old_names:
-            (out_dir / name).unlink(missing_ok=True)
-        fresh.save(out_dir)  # never a manifest listing shards that are gone
+            out.delete(name)
+        fresh.save(out)  # never a manifest listing shards that are gone
         return fresh
-    old = load_manifest(out_dir)
+    old = _load(out)
     if old.schema_version.split(".")[0] != SCHEMA_VERSION.split(".")[0] or old.priorkit_version != fresh.priorkit_version:
         raise ConfigError(
             f"{out_dir} was written by priorkit {old.priorkit_version} (schema v{old.schema_version}); this is "
@@ -151,20 +151,28 @@ def prepare_out_dir(out_dir: Path, config: RunConfig, overwrite: bool) -> Manife
     return old
 
 
-def shard_status(manifest: Manifest, out_dir: Path, log_id: str, shard_index: int, formats: Sequence[str]) -> str:
+def _load(out: Location) -> Manifest:
+    return load_manifest(out.local_path if out.is_local else out)
+
+
+def _matches(out: Location, entry: ShardEntry) -> bool:
+    """The file of ``entry`` is there with the size and sha256 the manifest records."""
+    return out.size(entry.name) == entry.bytes and out.sha256(entry.name) == entry.sha256
+
+
+def shard_status(manifest: Manifest, out_dir: "Path | str | Location", log_id: str, shard_index: int, formats: Sequence[str]) -> str:
     """Whether a shard must be (re)written: "done", "missing", "damaged" (a file's size or sha256 does
     not match its entry) or "incomplete" (frames lack a prior that a fetch can now supply).
 
     Hashing a 1,000-frame shard takes milliseconds (sha256 reads at about 1 GB/s); a damaged shard is
     never trusted.
     """
-    stem = shard_stem(log_id, shard_index)
+    out = location(out_dir)
     for fmt in formats:
-        entry = manifest.shards.get(f"{stem}.{fmt}")
-        path = out_dir / f"{stem}.{fmt}"
-        if entry is None or not path.exists():
+        entry = manifest.find(log_id, shard_index, fmt)
+        if entry is None or out.size(entry.name) is None:
             return "missing"
-        if path.stat().st_size != entry.bytes or sha256_of_file(path) != entry.sha256:
+        if not _matches(out, entry):
             return "damaged"
         if incomplete_reasons(entry, FETCH_REASONS):
             return "incomplete"
@@ -172,7 +180,7 @@ def shard_status(manifest: Manifest, out_dir: Path, log_id: str, shard_index: in
 
 
 def twin_source(
-    manifest: Manifest, out_dir: Path, log_id: str, shard_index: int, formats: Sequence[str]
+    manifest: Manifest, out_dir: "Path | str | Location", log_id: str, shard_index: int, formats: Sequence[str]
 ) -> tuple[ShardEntry, list[str]] | None:
     """The finished file of a shard from which its missing formats can be written, and those formats.
 
@@ -181,21 +189,19 @@ def twin_source(
     needs no extraction: its twin is converted from that file (:func:`write_twin`). Parquet is preferred
     as the source. None where no format is finished, or none is missing.
     """
-    stem = shard_stem(log_id, shard_index)
+    out = location(out_dir)
     finished, missing = [], []
-    for fmt in sorted(set(formats) | {e.format for e in manifest.shards.values() if e.name.startswith(stem + ".")},
-                      key=lambda f: f != "parquet"):
-        entry = manifest.shards.get(f"{stem}.{fmt}")
-        path = out_dir / f"{stem}.{fmt}"
-        if entry is None or not path.exists():
+    for fmt in sorted(set(formats) | {"parquet", "mcap"}, key=lambda f: f != "parquet"):
+        entry = manifest.find(log_id, shard_index, fmt)
+        if entry is None or out.size(entry.name) is None:
             if fmt in formats:
                 missing.append(fmt)
-        elif path.stat().st_size == entry.bytes and sha256_of_file(path) == entry.sha256 and not incomplete_reasons(entry, FETCH_REASONS):
+        elif _matches(out, entry) and not incomplete_reasons(entry, FETCH_REASONS):
             finished.append(entry)
     return (finished[0], missing) if finished and missing else None
 
 
-def write_twin(out_dir: Path, source: ShardEntry, fmt: str) -> ShardEntry:
+def write_twin(out_dir: "Path | str | Location", source: ShardEntry, fmt: str, formats: Sequence[str] = ("parquet", "mcap")) -> ShardEntry:
     """Write a finished shard again in another format, from its verified file (no extraction).
 
     The MCAP twin of a Parquet shard (or the Parquet twin of an MCAP one) holds the same rows and the
@@ -207,52 +213,67 @@ def write_twin(out_dir: Path, source: ShardEntry, fmt: str) -> ShardEntry:
     from priorkit.shards.mcap import read_mcap_shard, write_mcap_shard
     from priorkit.shards.parquet import read_parquet_shard, write_parquet_shard
 
-    src = out_dir / source.name
-    table, metadata = read_parquet_shard(src) if source.format == "parquet" else read_mcap_shard(src)
-    path = out_dir / f"{shard_stem(source.log_id, source.shard_index)}.{fmt}"
-    if fmt == "parquet":
-        write_parquet_shard(table, path)
-    elif fmt == "mcap":
-        write_mcap_shard(table, metadata, path)
-    else:  # pragma: no cover - OutputConfig allows only these two
-        raise ShardError(f"unknown shard format {fmt!r}")
+    out = location(out_dir)
+    with out.reading(source.name) as src:
+        table, metadata = read_parquet_shard(src) if source.format == "parquet" else read_mcap_shard(src)
+    name = shard_file_name(source.log_id, source.shard_index, fmt, tuple(formats))
+    with out.writing(name) as path:
+        if fmt == "parquet":
+            write_parquet_shard(table, path)
+        elif fmt == "mcap":
+            write_mcap_shard(table, metadata, path)
+        else:  # pragma: no cover - OutputConfig allows only these two
+            raise ShardError(f"unknown shard format {fmt!r}")
+        digest, size = sha256_of_file(path), path.stat().st_size
     return ShardEntry(
-        name=path.name,
+        name=name,
         format=fmt,
         log_id=source.log_id,
         shard_index=source.shard_index,
         frames=source.frames,
-        sha256=sha256_of_file(path),
-        bytes=path.stat().st_size,
+        sha256=digest,
+        bytes=size,
         first_frame_index=source.first_frame_index,
         last_frame_index=source.last_frame_index,
         presence=source.presence,
     )
 
 
-def adopt_shards(manifest: Manifest, out_dir: Path, config_hash: str, log_id: str, shard_indices: Sequence[int], formats: Sequence[str]) -> list[str]:
-    """List finished shards of a log that are on disk but not in the manifest, where they belong.
+def adopt_shards(
+    manifest: Manifest,
+    out_dir: "Path | str | Location",
+    config_hash: str,
+    log_id: str,
+    shard_indices: Sequence[int],
+    formats: Sequence[str],
+    present: "set[str] | None" = None,
+) -> list[str]:
+    """List finished shards of a log that are in the folder but not in the manifest, where they belong.
 
-    A driver killed between a worker's rename and the manifest's save leaves such files. One is adopted
-    when its embedded metadata names this config hash, this log and the shard index of its name, and it
-    decodes whole; the rest are left for the run to rewrite. Returns the adopted file names.
+    A driver killed between a worker's commit (a rename on disk, an upload on an object store) and the
+    manifest's save leaves such files. One is adopted when its embedded metadata names this config hash,
+    this log and the shard index of its name, and it decodes whole; the rest are left for the run to
+    rewrite. ``present``: the names in the folder, where the caller listed it once (else each is looked
+    up). Returns the adopted file names.
     """
+    out = location(out_dir)
     adopted = []
     for shard_index in shard_indices:
-        stem = shard_stem(log_id, shard_index)
         for fmt in formats:
-            name = f"{stem}.{fmt}"
-            path = out_dir / name
-            if name in manifest.shards or not path.is_file():
+            name = shard_file_name(log_id, shard_index, fmt, tuple(formats))
+            if name in manifest.shards or manifest.find(log_id, shard_index, fmt) is not None:
                 continue
-            entry = _entry_from_file(path, fmt, config_hash, log_id, shard_index)
+            if (name not in present) if present is not None else not out.is_file(name):
+                continue
+            with out.reading(name) as path:
+                entry = _entry_from_file(path, fmt, config_hash, log_id, shard_index, name)
             if entry is not None:
                 manifest.add(entry)
                 adopted.append(name)
     return adopted
 
 
-def _entry_from_file(path: Path, fmt: str, config_hash: str, log_id: str, shard_index: int) -> ShardEntry | None:
+def _entry_from_file(path: Path, fmt: str, config_hash: str, log_id: str, shard_index: int, name: str) -> ShardEntry | None:
     """The manifest entry of a finished shard file, or None where it is not this run's or not whole."""
     import pyarrow.compute as pc
 
@@ -275,7 +296,7 @@ def _entry_from_file(path: Path, fmt: str, config_hash: str, log_id: str, shard_
     frame_index = table.column("frame_index")
     presence = presence_of(table.column("present").to_pylist(), table.column("absent_reason").to_pylist(), PRESENCE_FIELDS)
     return ShardEntry(
-        name=path.name,
+        name=name,
         format=fmt,
         log_id=log_id,
         shard_index=shard_index,

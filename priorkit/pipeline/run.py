@@ -33,7 +33,7 @@ from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, resul
 from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_stem
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import read_osm_roads
-from priorkit.storage import LOCK_NAME, OutputLock
+from priorkit.storage import LOCK_NAME, Location, OutputLock, location
 
 __all__ = ["extract", "ExtractReport"]
 
@@ -54,7 +54,7 @@ class ExtractReport:
     over every shard of the run's logs in the manifest.
     """
 
-    out_dir: Path
+    out_dir: "Path | str"
     written: list[ShardEntry] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     failures: list[dict[str, str]] = field(default_factory=list)
@@ -84,7 +84,7 @@ class ExtractReport:
 
 def extract(
     config: RunConfig,
-    out_dir: Path,
+    out_dir: "Path | str | Location",
     *,
     overwrite: bool = False,
     workers: int = 1,
@@ -93,7 +93,8 @@ def extract(
     progress: Callable[[int, int], None] | None = None,
     allow_missing: bool = False,
 ) -> ExtractReport:
-    """Write every configured log's shards and the manifest into ``out_dir``.
+    """Write every configured log's shards and the manifest into ``out_dir`` (a folder or a URI such as
+    ``s3://bucket/prefix``: see :mod:`priorkit.storage`).
 
     The run holds ``out_dir``'s lock throughout (a second run into it fails at once). A log that cannot be
     read, or a shard that fails, is reported in the manifest's ``failures`` and in the returned report; the
@@ -116,27 +117,29 @@ def extract(
         MissingFetchError: the cache lacks fetched inputs (without ``allow_missing``).
         ConfigError: ``out_dir`` holds another config's shards, or is not a folder.
     """
-    out_dir = Path(out_dir)
+    out = location(out_dir)
     if executor not in ("local", "ray"):
         raise ConfigError(f"executor must be \"local\" or \"ray\", got {executor!r}")
     if config.sd is not None and config.sd.osm is not None:
         # A missing or broken extract fails the run once, up front.
         read_osm_roads(config.sd.osm, config.sd.max_missing_node_fraction)
-    created = not out_dir.exists()
-    ensure_out_dir(out_dir)
+    created = not out.exists() if out.is_local else not out.list_files()
+    out.ensure()
     try:
-        with OutputLock(out_dir, "extract"):
-            return _extract_locked(config, out_dir, overwrite, workers, executor, ray_address, progress, allow_missing)
+        with OutputLock(out, "extract"):
+            return _extract_locked(config, out, overwrite, workers, executor, ray_address, progress, allow_missing)
     except MissingFetchError:
-        # Refused before writing anything: leave no empty folder behind.
-        if created and {p.name for p in out_dir.iterdir()} <= {LOCK_NAME, MANIFEST_NAME}:
-            shutil.rmtree(out_dir, ignore_errors=True)
+        # Refused before writing anything: leave no empty folder (or manifest object) behind.
+        if created and out.is_local and {p.name for p in out.local_path.iterdir()} <= {LOCK_NAME, MANIFEST_NAME}:
+            shutil.rmtree(out.local_path, ignore_errors=True)
+        elif created and not out.is_local:
+            out.delete(MANIFEST_NAME)
         raise
 
 
 def _extract_locked(
     config: RunConfig,
-    out_dir: Path,
+    out_dir: Location,
     overwrite: bool,
     workers: int,
     executor: str,
@@ -145,14 +148,16 @@ def _extract_locked(
     allow_missing: bool,
 ) -> ExtractReport:
     manifest = prepare_out_dir(out_dir, config, overwrite)
-    report = ExtractReport(out_dir=out_dir)
-    state = _RunState(manifest, report, out_dir, progress)
+    report = ExtractReport(out_dir=out_dir.local_path if out_dir.is_local else out_dir.display())
+    state = _RunState(manifest, report, out_dir, progress, formats=tuple(config.output.format))
     frames_by_log: dict[str, LogFrames] = {}
     entries: dict[str, str] = {}
     tasks: list[tuple[str, int, np.ndarray]] = []
     config_hash = config.config_hash()
     formats = config.output.format
     run_logs: list[str] = []
+    # One listing of an object store instead of a request per shard file (adoption looks for unlisted ones).
+    present = None if out_dir.is_local else set(out_dir.list_files())
     for entry, item in iter_entries(config):
         if isinstance(item, PriorkitError):
             log.info("%s", item)  # reported once, by the caller, from report.failures
@@ -182,7 +187,7 @@ def _extract_locked(
         }
         run_logs.append(frames.log_id)
         shards = shard_tasks(frames, config.output.frames_per_shard)
-        report.adopted += adopt_shards(manifest, out_dir, config_hash, frames.log_id, [i for i, _ in shards], formats)
+        report.adopted += adopt_shards(manifest, out_dir, config_hash, frames.log_id, [i for i, _ in shards], formats, present)
         pending = False
         for shard_index, positions in shards:
             stem = shard_stem(frames.log_id, shard_index)
@@ -216,7 +221,9 @@ def _extract_locked(
             {"entry": entries[log_id], "log_id": log_id, "shard_index": i, "positions": p.tolist()}
             for log_id, i, p in tasks
         ]
-        for row in run_on_ray(rows, ShardWriter, (config, str(out_dir)), workers, ray_address):
+        # Workers on other machines resolve the folder from its URI (a local path: made absolute).
+        where = out_dir.uri if not out_dir.is_local or "://" in out_dir.uri else str(out_dir.local_path)
+        for row in run_on_ray(rows, ShardWriter, (config, where), workers, ray_address):
             state.record(result_from_row(row))
     elif tasks:
         set_local_writer(ShardWriter(config, out_dir, frames_by_log))  # forked workers inherit it, frames and all
@@ -236,7 +243,7 @@ def _convert(state: "_RunState", source: ShardEntry, missing: list[str]) -> bool
     written = []
     try:
         for fmt in missing:
-            written.append(write_twin(state.out_dir, source, fmt))
+            written.append(write_twin(state.out_dir, source, fmt, state.formats))
     except Exception as exc:  # an unreadable source: extracting the shard again rewrites every format
         log.warning("shard %s: cannot write its %s from %s (%s); extracting it again", source.name.rsplit(".", 1)[0],
                     "/".join(missing), source.name, exc)
@@ -308,9 +315,10 @@ class _RunState:
 
     manifest: Manifest
     report: ExtractReport
-    out_dir: Path
+    out_dir: Location
     progress: Callable[[int, int], None] | None
     total: int = 0
+    formats: tuple[str, ...] = ("parquet",)
 
     def record(self, result: ShardResult) -> None:
         name = shard_stem(result.log_id, result.shard_index)

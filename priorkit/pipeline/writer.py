@@ -23,7 +23,8 @@ from priorkit.pipeline.extractor import LogExtractor
 from priorkit.pipeline.frames import read_log_frames
 from priorkit.pipeline.outdir import presence_of
 from priorkit.shards.files import sha256_of_file
-from priorkit.shards.manifest import ShardEntry, shard_stem
+from priorkit.shards.manifest import ShardEntry, shard_file_name
+from priorkit.storage import Location, location
 from priorkit.shards.parquet import write_parquet_shard
 from priorkit.shards.schema import PRESENCE_FIELDS, arrow_schema, records_to_table
 from priorkit.sources.logs import LogFrames
@@ -44,7 +45,13 @@ class ShardResult:
     frames: int = 0
 
 
-def write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, positions: np.ndarray) -> ShardResult:
+def write_shard(extractor: LogExtractor, out_dir: "Path | str | Location", shard_index: int, positions: np.ndarray) -> ShardResult:
+    """Extract and write one shard in every configured format; its entries, or the error.
+
+    Each file is written once under its final name (:meth:`priorkit.storage.Location.writing`: a rename on
+    disk, one upload on an object store), its size and sha256 taken from the bytes written.
+    """
+    out = location(out_dir)
     frames = extractor.frames
     config = extractor.config
     try:
@@ -52,26 +59,27 @@ def write_shard(extractor: LogExtractor, out_dir: Path, shard_index: int, positi
         metadata = extractor.metadata()
         schema = arrow_schema(config.window.points_per_polyline, metadata)
         table = records_to_table(records, schema)
-        stem = shard_stem(frames.log_id, shard_index)
         presence = presence_of([r.presence() for r in records], [r.reasons() for r in records], PRESENCE_FIELDS)
         entries = []
         for fmt in config.output.format:
-            path = out_dir / f"{stem}.{fmt}"
-            if fmt == "parquet":
-                write_parquet_shard(table, path)
-            else:
-                from priorkit.shards.mcap import write_mcap_shard
+            name = shard_file_name(frames.log_id, shard_index, fmt, config.output.format)
+            with out.writing(name) as path:
+                if fmt == "parquet":
+                    write_parquet_shard(table, path)
+                else:
+                    from priorkit.shards.mcap import write_mcap_shard
 
-                write_mcap_shard(table, metadata, path)
+                    write_mcap_shard(table, metadata, path)
+                digest, size = sha256_of_file(path), path.stat().st_size
             entries.append(
                 ShardEntry(
-                    name=path.name,
+                    name=name,
                     format=fmt,
                     log_id=frames.log_id,
                     shard_index=shard_index,
                     frames=len(records),
-                    sha256=sha256_of_file(path),
-                    bytes=path.stat().st_size,
+                    sha256=digest,
+                    bytes=size,
                     first_frame_index=records[0].frame_index,
                     last_frame_index=records[-1].frame_index,
                     presence=presence,
@@ -94,9 +102,9 @@ class ShardWriter:
     its shards with that error, built once.
     """
 
-    def __init__(self, config: RunConfig, out_dir: str | Path, frames_by_log: dict[str, LogFrames] | None = None) -> None:
+    def __init__(self, config: RunConfig, out_dir: "str | Path | Location", frames_by_log: dict[str, LogFrames] | None = None) -> None:
         self.config = config
-        self.out_dir = Path(out_dir)
+        self.out_dir = location(out_dir)
         self.frames_by_log = dict(frames_by_log or {})
         self._log_id: str | None = None
         self._extractor: LogExtractor | PriorkitError | None = None

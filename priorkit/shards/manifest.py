@@ -15,7 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from priorkit.errors import ShardError
-from priorkit.shards.files import atomic_write_bytes
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from priorkit.storage import Location
 
 __all__ = [
     "MANIFEST_NAME",
@@ -27,6 +30,8 @@ __all__ = [
     "load_manifest",
     "manifest_path",
     "incomplete_reasons",
+    "MCAP_DIR",
+    "shard_file_name",
 ]
 
 #: The manifest's name: a leading underscore, so Parquet readers (pyarrow, pandas, DuckDB, Spark) that
@@ -46,6 +51,23 @@ def shard_index_of(frame_index: Any, frames_per_shard: int) -> Any:
 def shard_stem(log_id: str, shard_index: int) -> str:
     """File stem of a log's shard: ``<log_id>-<shard_index:05d>`` (unsafe characters replaced by ``_``)."""
     return f"{_UNSAFE.sub('_', log_id)}-{shard_index:05d}"
+
+
+#: Where MCAP shards go when a run also writes Parquet: a folder Parquet dataset readers skip (``_``).
+MCAP_DIR = "_mcap"
+
+
+def shard_file_name(log_id: str, shard_index: int, fmt: str, formats: "tuple[str, ...] | list[str]") -> str:
+    """The file name (relative to the output folder) of a shard in format ``fmt`` for a run writing ``formats``.
+
+    Parquet shards lie at the top of the folder; MCAP shards too when the run writes MCAP only, else under
+    ``_mcap/`` so that every file at the top that is not a Parquet shard starts with ``_`` or ``.`` (Parquet
+    readers opening the folder as a dataset skip those).
+    """
+    name = f"{shard_stem(log_id, shard_index)}.{fmt}"
+    if fmt != "parquet" and "parquet" in formats:
+        return f"{MCAP_DIR}/{name}"
+    return name
 
 
 @dataclass(frozen=True)
@@ -103,10 +125,26 @@ class Manifest:
             "failures": self.failures,
         }
 
-    def save(self, out_dir: Path) -> None:
-        """Write ``_manifest.json`` atomically (and drop a 0.1 ``manifest.json`` it replaces)."""
-        atomic_write_bytes(out_dir / MANIFEST_NAME, (json.dumps(self.to_json(), indent=1) + "\n").encode())
-        (out_dir / LEGACY_MANIFEST_NAME).unlink(missing_ok=True)
+    def save(self, out_dir: "Path | str | Location") -> None:
+        """Write ``_manifest.json`` whole (a local file through a rename, an object in one upload), and drop
+        a 0.1 ``manifest.json`` it replaces."""
+        from priorkit.storage import location
+
+        where = location(out_dir)
+        where.write_bytes(MANIFEST_NAME, (json.dumps(self.to_json(), indent=1) + "\n").encode())
+        if where.is_local:
+            (where.local_path / LEGACY_MANIFEST_NAME).unlink(missing_ok=True)
+        elif where.exists(LEGACY_MANIFEST_NAME):
+            where.delete(LEGACY_MANIFEST_NAME)
+
+    def find(self, log_id: str, shard_index: int, fmt: str) -> ShardEntry | None:
+        """The entry of one shard's file in one format, wherever it lies (``stem.mcap`` or ``_mcap/stem.mcap``)."""
+        for name in (shard_file_name(log_id, shard_index, fmt, ("parquet", fmt)),
+                     shard_file_name(log_id, shard_index, fmt, (fmt,))):
+            entry = self.shards.get(name)
+            if entry is not None:
+                return entry
+        return None
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "Manifest":
@@ -134,7 +172,7 @@ def incomplete_reasons(entry: ShardEntry, reasons: frozenset[str] | set[str]) ->
     return out
 
 
-def manifest_path(out_dir: Path) -> Path:
+def manifest_path(out_dir: Path) -> Path:  # local folders only
     """The manifest file of an output folder: ``_manifest.json``, or a 0.1 ``manifest.json`` if only it exists."""
     out_dir = Path(out_dir)
     new = out_dir / MANIFEST_NAME
@@ -148,6 +186,10 @@ def load_manifest(path: Path) -> Manifest:
     Raises:
         ShardError: missing or unreadable manifest.
     """
+    from priorkit.storage import Location, is_uri
+
+    if isinstance(path, Location) or is_uri(path):
+        return _load_remote_manifest(path)
     path = Path(path)
     if path.is_dir():
         path = manifest_path(path)
@@ -163,3 +205,29 @@ def load_manifest(path: Path) -> Manifest:
         return Manifest.from_json(json.loads(path.read_text(encoding="utf-8")))
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise ShardError(f"manifest {path} is corrupt ({exc}); rerun `priorkit extract` with --overwrite") from None
+
+
+def _load_remote_manifest(where: "Location | str") -> Manifest:
+    """The manifest of a folder on an object store (or given as a URI)."""
+    from priorkit.storage import Location, location
+
+    loc = location(where)
+    name = MANIFEST_NAME
+    if loc.key().endswith("/" + MANIFEST_NAME) or loc.key().endswith("/" + LEGACY_MANIFEST_NAME):
+        name = loc.key().rsplit("/", 1)[1]
+        loc = Location(loc.uri.rstrip("/").rsplit("/", 1)[0])
+    try:
+        data = loc.read_bytes(name)
+    except FileNotFoundError:
+        try:
+            data = loc.read_bytes(LEGACY_MANIFEST_NAME)
+            name = LEGACY_MANIFEST_NAME
+        except FileNotFoundError:
+            raise ShardError(
+                f"{loc.display(MANIFEST_NAME)} does not exist; is {loc.display()} a priorkit output folder "
+                "(the --out of `priorkit extract`)?"
+            ) from None
+    try:
+        return Manifest.from_json(json.loads(data.decode("utf-8")))
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
+        raise ShardError(f"manifest {loc.display(name)} is corrupt ({exc}); rerun `priorkit extract` with --overwrite") from None

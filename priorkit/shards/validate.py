@@ -22,8 +22,8 @@ import pyarrow.compute as pc
 
 from priorkit.errors import PriorkitError, SchemaError
 from priorkit.shards.files import sha256_of_file
-from priorkit.storage import LOCK_NAME
-from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, Manifest, ShardEntry, load_manifest, manifest_path
+from priorkit.storage import LOCK_NAME, is_uri
+from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, MCAP_DIR, Manifest, ShardEntry, load_manifest, manifest_path
 from priorkit.shards.schema import arrow_schema, check_version, read_metadata
 
 __all__ = ["Problem", "ValidationReport", "validate_dir", "PROBLEM_KINDS"]
@@ -162,7 +162,8 @@ def _decode(path: Path, fmt: str) -> tuple[pa.Table, dict[str, Any]]:
 
 def _check_shard(report: ValidationReport, out_dir: Path, entry: ShardEntry, deep: bool) -> None:
     path = out_dir / entry.name
-    if "/" in entry.name or "\\" in entry.name or entry.name.startswith("."):
+    plain = entry.name[len(MCAP_DIR) + 1:] if entry.format == "mcap" and entry.name.startswith(MCAP_DIR + "/") else entry.name
+    if "/" in plain or "\\" in plain or plain.startswith("."):
         report.add(entry.name, "manifest", f"manifest entry names a file outside {out_dir}; rerun `priorkit extract --overwrite`")
         return
     if entry.format not in _FORMATS or not entry.name.endswith(f".{entry.format}"):
@@ -173,7 +174,7 @@ def _check_shard(report: ValidationReport, out_dir: Path, entry: ShardEntry, dee
                    "with the same config to rewrite it")
         return
     report.shards_checked += 1
-    stem = entry.name.rsplit(".", 1)[0]
+    stem = plain.rsplit(".", 1)[0]
     report.shard_frames[stem] = max(report.shard_frames.get(stem, 0), entry.frames)
     before = len(report.problems)
     try:
@@ -219,8 +220,12 @@ def _without_hints(message: str) -> str:
 
 def _check_foreign(report: ValidationReport, out_dir: Path, manifest: Manifest) -> None:
     listed = set(manifest.shards)
-    for child in sorted(out_dir.iterdir()):
-        if child.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME, LOCK_NAME) or child.name in listed:
+    children = sorted(out_dir.iterdir())
+    if (out_dir / MCAP_DIR).is_dir():  # the MCAP twins of a run writing Parquet too
+        children = [c for c in children if c.name != MCAP_DIR] + sorted((out_dir / MCAP_DIR).iterdir())
+    for child in children:
+        name = child.relative_to(out_dir).as_posix()
+        if name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME, LOCK_NAME) or name in listed:
             continue
         if _TEMPORARY.match(child.name):
             report.add(child, "leftover", "an unfinished temporary file of a killed run; delete it "
@@ -239,6 +244,8 @@ def validate_dir(out_dir: str | Path, *, deep: bool = True) -> ValidationReport:
     its columns, frame count and frame range; without it only presence, size and sha256 are checked.
     Never raises for a problem in the folder: it is reported.
     """
+    if is_uri(str(out_dir)):
+        return _validate_remote(str(out_dir), deep)
     out_dir = Path(out_dir)
     if out_dir.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) and out_dir.is_file():
         out_dir = out_dir.parent  # the folder's manifest given for the folder
@@ -270,7 +277,7 @@ def validate_dir(out_dir: str | Path, *, deep: bool = True) -> ValidationReport:
             report.add(name, "manifest", f"manifest key {name!r} lists file {entry.name!r}; rerun `priorkit extract --overwrite`")
             continue
         _check_shard(report, out_dir, entry, deep)
-        by_stem.setdefault(name.rsplit(".", 1)[0], []).append(entry)
+        by_stem.setdefault(name.rsplit("/", 1)[-1].rsplit(".", 1)[0], []).append(entry)
     for stem, entries in by_stem.items():
         if len({e.frames for e in entries}) > 1:
             counts = ", ".join(f"{e.name}: {e.frames}" for e in entries)
@@ -279,3 +286,56 @@ def validate_dir(out_dir: str | Path, *, deep: bool = True) -> ValidationReport:
     order = {k: i for i, k in enumerate(PROBLEM_KINDS)}
     report.problems.sort(key=lambda p: order.get(p.kind, len(order)))
     return report
+
+
+def _validate_remote(uri: str, deep: bool) -> ValidationReport:
+    """:func:`validate_dir` of a folder on an object store: the manifest and every listed shard are
+    downloaded into a temporary folder and checked there (sha256 and decoding read every byte anyway);
+    unlisted objects are only named (empty placeholders), never downloaded. Paths in the report are the
+    (redacted) URIs."""
+    import shutil
+    import tempfile
+
+    from priorkit.storage import Location, location
+
+    where = location(uri)
+    if where.key().rsplit("/", 1)[-1] in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
+        where = Location(where.uri.rstrip("/").rsplit("/", 1)[0])
+    shown = where.display()
+    tmp = Path(tempfile.mkdtemp(prefix="priorkit-validate-"))
+    try:
+        try:
+            files = where.list_files()
+        except PriorkitError as exc:
+            report = ValidationReport(Path(shown), deep=deep)
+            report.add(shown, "missing", str(exc))
+            return report
+        if not files:
+            report = ValidationReport(Path(shown), deep=deep)
+            report.add(shown, "missing", "no such folder (no object under this prefix); pass the --out of `priorkit extract`")
+            return report
+        listed: set[str] = set()
+        for manifest_name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
+            if manifest_name in files:
+                where.download(manifest_name, tmp / manifest_name)
+                try:
+                    listed = set(load_manifest(tmp / manifest_name).shards)
+                except PriorkitError:
+                    pass
+                break
+        for name in files:
+            if name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
+                continue
+            target = tmp / name
+            if name in listed:
+                where.download(name, target)
+            else:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                target.touch()
+        report = validate_dir(tmp, deep=deep)
+        local = str(tmp)
+        report.out_dir = Path(shown) if "://" not in shown else shown  # type: ignore[assignment]
+        report.problems = [Problem(p.path.replace(local, shown), p.kind, p.message.replace(local, shown)) for p in report.problems]
+        return report
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
