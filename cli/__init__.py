@@ -111,7 +111,28 @@ out = _console(stderr=False)
 VERBOSE = typer.Option(0, "--verbose", "-v", count=True, help="More log output on stderr (-vv for debug).")
 QUIET = typer.Option(False, "--quiet", "-q", help="Only errors: no logs, progress or closing summary (a command's report, like inspect's or --json's, still prints).")
 CONFIG = typer.Argument(..., metavar="CONFIG", help="The run's TOML config (paths inside are relative to it).")
-OUT_DIR = typer.Argument(..., metavar="DIR", help="An output folder of `priorkit extract`.")
+class uri(str):
+    """A local path or a URI (``s3://bucket/prefix``), kept a string (a Path would fold ``//``)."""
+
+
+def path_or_uri(value: str) -> str:
+    return str(value)
+
+
+OUT_DIR = typer.Argument(..., metavar="DIR", parser=path_or_uri, help="An output folder of `priorkit extract` (a path or a URI such as s3://bucket/prefix).")
+
+
+def _in_folder(folder: str, name: str) -> str:
+    """``folder/name`` for a path or a URI (redacted: no credential is ever printed)."""
+    from priorkit.storage import is_uri, redact_uri
+
+    return f"{redact_uri(folder).rstrip('/')}/{name}" if is_uri(folder) else str(Path(folder) / name)
+
+
+def redact_uri(text: str) -> str:
+    from priorkit.storage import redact_uri as _redact
+
+    return _redact(text)
 
 
 def _json_option(what: str) -> Any:
@@ -236,7 +257,7 @@ def _executor(value: str) -> str:
 @_handles_errors
 def extract(
     config: Path = CONFIG,
-    out_dir: Path = typer.Option(..., "--out", "-o", metavar="DIR", help="Output folder for shards and _manifest.json (created if missing)."),
+    out_dir: Optional[uri] = typer.Option(None, "--out", "-o", metavar="DIR", parser=path_or_uri, help="Output folder (created if missing), or a URI: s3://bucket/prefix (default: [output] dir)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo every shard (default: skip finished ones)."),
     format: Optional[list[str]] = typer.Option(
         None, "--format", "-f", metavar="FORMATS", callback=_formats,
@@ -266,7 +287,12 @@ def extract(
     _logging(verbose, quiet)
     cfg = _load(config)
     if format:
-        cfg = cfg.replace(output=OutputConfig(format=tuple(format), frames_per_shard=cfg.output.frames_per_shard))
+        cfg = cfg.replace(output=OutputConfig(format=tuple(format), frames_per_shard=cfg.output.frames_per_shard, dir=cfg.output.dir))
+    if out_dir is None:
+        if cfg.output.dir is None:
+            raise typer.BadParameter("give the folder or URI to write the shards to (or [output] dir in the config)",
+                                     param_hint="'--out' / '-o'")
+        out_dir = cfg.output.dir
     n_workers = default_workers() if workers == 0 else workers
     start = time.perf_counter()
     with _progress(quiet or as_json, "extract") as bar:
@@ -288,8 +314,8 @@ def extract(
     adopted = sorted({name.rsplit(".", 1)[0] for name in report.adopted})
     if as_json:
         _echo_json({
-            "out_dir": str(out_dir),
-            "manifest": str(out_dir / MANIFEST_NAME),
+            "out_dir": redact_uri(out_dir),
+            "manifest": _in_folder(out_dir, MANIFEST_NAME),
             "ok": report.ok,
             "elapsed_s": round(elapsed, 3),
             "frames_written": report.frames_written,
@@ -318,7 +344,7 @@ def extract(
             extra += f"; added {added} to {len(converted)} finished shard(s) ({len(report.converted)} file(s))"
         out.print(
             f"wrote {len(written)} shard(s) ({len(report.written)} file(s)), {report.frames_written} frames in "
-            f"{elapsed:.2f} s; skipped {len(report.skipped)} finished shard(s){extra}; manifest: {out_dir / MANIFEST_NAME}"
+            f"{elapsed:.2f} s; skipped {len(report.skipped)} finished shard(s){extra}; manifest: {_in_folder(out_dir, MANIFEST_NAME)}"
         )
         for prior, counts in report.presence.items():
             total = sum(counts.values())
@@ -328,7 +354,7 @@ def extract(
         err.print("warning: incomplete until fetched: " + ", ".join(f"{n} frames {k}" for k, n in report.incomplete_frames.items())
                   + "; run `priorkit fetch`, then extract again")
     if report.failures:
-        _failure_lines(report.failures, f" (all in {out_dir / MANIFEST_NAME})")
+        _failure_lines(report.failures, f" (all in {_in_folder(out_dir, MANIFEST_NAME)})")
         raise typer.Exit(EXIT_DATA)
 
 
@@ -445,7 +471,7 @@ def plan(config: Path = CONFIG, as_json: bool = _json_option("one object per log
 
 @app.command(cls=_Command)
 @_handles_errors
-def inspect(out_dir: Path = OUT_DIR, as_json: bool = _json_option("the summary as one object"),
+def inspect(out_dir: uri = OUT_DIR, as_json: bool = _json_option("the summary as one object"),
             verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
     """Summarise shards: frames, logs, presence per prior with absence reasons, polylines per class, window, CRS."""
     from priorkit.shards.summary import summarize
@@ -501,7 +527,7 @@ def _png_path(value: Path) -> Path:
 
 @app.command(cls=_Command)
 @_handles_errors
-def render(out_dir: Path = OUT_DIR,
+def render(out_dir: uri = OUT_DIR,
            frame: int = typer.Option(..., "--frame", "-n", metavar="N", help="frame_index of the frame within its log."),
            image: Path = typer.Option(..., "--out", "-o", metavar="FILE.png", callback=_png_path, help="PNG file to write (its folder is created)."),
            log_id: Optional[str] = typer.Option(None, "--log", metavar="LOG_ID", help="The log, where the folder holds several."),
@@ -626,7 +652,7 @@ def fetch(
 @app.command(cls=_Command)
 @_handles_errors
 def validate(
-    out_dir: Path = OUT_DIR,
+    out_dir: uri = OUT_DIR,
     quick: bool = typer.Option(False, "--quick", help="Check presence, size and sha256 only (no decoding)."),
     as_json: bool = _json_option("the report as one object"),
     verbose: int = VERBOSE,

@@ -338,10 +338,13 @@ OUTPUT_FORMATS = ("parquet", "mcap")
 
 @dataclass(frozen=True)
 class OutputConfig:
-    """Shard output: formats written and frames per shard."""
+    """Shard output: formats written, frames per shard, and (optionally) where: ``dir``, a folder (relative
+    to the config file) or a URI (``s3://bucket/prefix``), used when ``--out`` is not given. Where the
+    output goes is not part of the config hash: the shards' bytes do not depend on it."""
 
     format: tuple[str, ...] = ("parquet",)
     frames_per_shard: int = 1000
+    dir: str | None = None
 
     def __post_init__(self) -> None:
         bad = [f for f in self.format if f not in OUTPUT_FORMATS]
@@ -355,9 +358,22 @@ class OutputConfig:
 
 @dataclass(frozen=True)
 class CacheConfig:
-    """The on-disk fetch cache (OSM from Overpass, tiles)."""
+    """The fetch cache (OSM from Overpass, tiles).
+
+    ``dir``: the local folder readers and writers use. ``[cache] dir`` in a config may also be a URI
+    (``s3://bucket/cache``): then ``uri`` holds it and ``dir`` is its local mirror (``[cache] local_dir``,
+    default under ``~/.cache/priorkit/mirror/``); ``priorkit fetch`` uploads what it adds, and every
+    extract worker downloads what it lacks (:class:`priorkit.storage.CacheStore`).
+    """
 
     dir: Path = Path(".priorkit-cache")
+    uri: str | None = None
+
+    def store(self) -> "Any":
+        """The :class:`priorkit.storage.CacheStore` of this cache (local-only where ``uri`` is None)."""
+        from priorkit.storage import CacheStore
+
+        return CacheStore(self.uri, self.dir) if self.uri else CacheStore(None, self.dir)
 
 
 @dataclass(frozen=True)
@@ -397,6 +413,7 @@ class RunConfig:
                     payload[section].pop(key, None)
         # Which files a run writes (Parquet, MCAP) is not what the priors are: a run may add a format.
         payload["output"].pop("format", None)
+        payload["output"].pop("dir", None)  # where shards go is not what they are
         sat = payload.get("satellite")
         if isinstance(sat, dict):
             sat["tiles"] = _relative_tiles(sat["tiles"], base)
@@ -495,12 +512,32 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
         if name == "frames":
             table = dict(table)
             table["logs"] = _expand_logs(table.get("logs", []), base, where)
+        if name == "output" and isinstance(table.get("dir"), str) and not _is_uri(table["dir"]):
+            table = dict(table)
+            table["dir"] = str(Path(table["dir"]) if Path(table["dir"]).is_absolute() else base / table["dir"])
+        if name == "cache" and isinstance(table.get("dir"), str) and _is_uri(table["dir"]):
+            table = dict(table)  # the cache on an object store, mirrored in a local folder
+            table["uri"] = table.pop("dir")
+            if "local_dir" in table:
+                table["dir"] = table.pop("local_dir")
+            else:
+                from priorkit.storage import CacheStore
+
+                table["dir"] = str(CacheStore(table["uri"]).local_dir)
+        elif name == "cache" and "local_dir" in table:
+            raise ConfigError(f"{where}: [cache] local_dir is only for a cache dir given as a URI (s3://...)")
         if name == "satellite" and isinstance(table.get("tiles"), str):
             table = dict(table)
             table["tiles"] = _resolve_local_tiles(table["tiles"], base)
             _check_tile_template(table["tiles"], where)
         sections[name] = _build(cls, table, name, where, base)
     return RunConfig(path=path, **sections)
+
+
+def _is_uri(value: str) -> bool:
+    from priorkit.storage import is_uri
+
+    return is_uri(value) and not value.lower().startswith("file://")
 
 
 def _resolve_local_tiles(tiles: str, base: Path) -> str:

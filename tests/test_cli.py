@@ -62,7 +62,9 @@ def test_every_command_has_help_with_honest_metavars(command):
 
 def test_help_shows_brackets_as_written():
     result = runner.invoke(app, ["extract", "--help"], terminal_width=200)
-    assert "(overrides [output] format" in result.output
+    # The help column wraps where rich likes: read it as one text.
+    text = " ".join(line.strip().strip("│").strip() for line in result.output.splitlines())
+    assert "(overrides [output] format" in text
     assert "Usage: priorkit extract [OPTIONS] CONFIG" in result.output
 
 

@@ -490,14 +490,25 @@ def _wrap(path: Path, row_group: int | None, exc: Exception) -> ShardError:
     )
 
 
-def read_mcap_layout(path: Path) -> McapLayout:
+def read_mcap_layout(path: Any, where: str | None = None) -> McapLayout:
     """The version-checked metadata and row-group layout of an MCAP shard (reads only the summary).
+
+    ``path``: a local path, or an open seekable binary file (a remote object); ``where``: its name in
+    messages.
 
     Raises:
         ShardError: missing, truncated or not MCAP. SchemaError: not priorkit's, or another major version.
     """
     from mcap.reader import make_reader
 
+    if hasattr(path, "read"):
+        label = Path(where or "shard.mcap")
+        try:
+            return _layout_from(make_reader(path, validate_crcs=True), str(label))
+        except PriorkitError:
+            raise
+        except Exception as exc:  # a corrupt file can make the MCAP parser raise anything
+            raise _wrap(label, None, exc) from exc
     path = Path(path)
     try:
         with open(path, "rb") as fh:

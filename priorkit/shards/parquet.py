@@ -41,17 +41,20 @@ def write_parquet_shard(table: pa.Table, path: Path, row_group_frames: int = ROW
             tmp.unlink()
 
 
-def read_parquet_shard(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
+def read_parquet_shard(path: Any, columns: list[str] | None = None, where: str | None = None) -> tuple[pa.Table, dict[str, Any]]:
     """Read a shard and its version-checked priorkit metadata, checking every page's CRC as it decodes.
+
+    ``path``: a local path or an open seekable file (a remote object); ``where``: its name in messages.
 
     Raises:
         ShardError: the file is missing, truncated, not Parquet, or a page fails its checksum.
         SchemaError: it is not a priorkit shard or has another major schema version.
     """
+    where = where or str(path)
     try:
         pf = pq.ParquetFile(path, page_checksum_verification=True)
-        md = read_metadata(pf.schema_arrow, str(path))
+        md = read_metadata(pf.schema_arrow, where)
         table = pf.read(columns=columns)
     except (pa.ArrowInvalid, OSError) as exc:
-        raise ShardError(f"shard {path} cannot be read ({exc}); run `priorkit validate` on its folder") from None
+        raise ShardError(f"shard {where} cannot be read ({exc}); run `priorkit validate` on its folder") from None
     return table, md

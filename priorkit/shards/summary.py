@@ -16,6 +16,7 @@ import pyarrow.compute as pc
 from priorkit.errors import ShardError
 from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, load_manifest
 from priorkit.shards.parquet import read_parquet_shard
+from priorkit.storage import Location, is_uri
 from priorkit.shards.schema import PRESENCE_FIELDS, FrameRecord, table_to_records
 
 __all__ = ["summarize", "find_frame"]
@@ -23,32 +24,47 @@ __all__ = ["summarize", "find_frame"]
 _SUMMARY_COLUMNS = ["log_id", "frame_source", "split", "sd_class", "hd_class", "gt_class", "present", "absent_reason"]
 
 
-def _folder(out_dir: str | Path) -> Path:
-    """The output folder, also where its manifest file was given (``inspect out/demo/_manifest.json``)."""
-    out_dir = Path(out_dir)
-    if out_dir.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) and out_dir.is_file():
-        return out_dir.parent
-    return out_dir
+def _folder(out_dir: "str | Path | Location") -> "Location":
+    """The output folder (a path or a URI), also where its manifest file was given
+    (``inspect out/demo/_manifest.json``)."""
+    if isinstance(out_dir, Location):
+        return out_dir
+    text = str(out_dir)
+    if not is_uri(text):
+        p = Path(text)
+        return Location(str(p.parent if p.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) and p.is_file() else p))
+    if text.rstrip("/").rsplit("/", 1)[-1] in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
+        text = text.rstrip("/").rsplit("/", 1)[0]
+    return Location(text)
 
 
-def _shards(out_dir: Path) -> list[Path]:
-    """One file per shard: the Parquet one, or the MCAP one where the run wrote MCAP only."""
-    manifest = load_manifest(out_dir)
+def _manifest(where: "Location") -> Any:
+    return load_manifest(where.local_path if where.is_local else where)
+
+
+def _shards(manifest: Any) -> list[str]:
+    """One file name per shard: the Parquet one, or the MCAP one where the run wrote MCAP only."""
     stems: dict[str, str] = {}
     for name, entry in sorted(manifest.shards.items()):
-        stem = name.rsplit(".", 1)[0]
+        stem = name.rsplit("/", 1)[-1].rsplit(".", 1)[0]
         if entry.format == "parquet" or stem not in stems:
             stems[stem] = name
-    return [out_dir / stems[s] for s in sorted(stems)]
+    return [stems[s] for s in sorted(stems)]
 
 
-def _read_shard(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
-    if path.suffix == ".mcap":
+def _read_shard(where: "Location", name: str, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
+    if name.endswith(".mcap"):
         from priorkit.shards.mcap import read_mcap_shard
 
-        table, md = read_mcap_shard(path)
+        with where.reading(name) as path:
+            table, md = read_mcap_shard(path)
         return (table.select(columns) if columns else table), md
-    return read_parquet_shard(path, columns=columns)
+    source = where.source(name)
+    try:
+        return read_parquet_shard(source, columns=columns, where=where.display(name))
+    finally:
+        if not isinstance(source, str):
+            source.close()
 
 
 def _class_counts(column: pa.ChunkedArray) -> dict[int, int]:
@@ -63,8 +79,8 @@ def summarize(out_dir: str | Path) -> dict[str, Any]:
     manifest file.
     """
     out_dir = _folder(out_dir)
-    manifest = load_manifest(out_dir)
-    shards = _shards(out_dir)
+    manifest = _manifest(out_dir)
+    shards = _shards(manifest)
     presence: dict[str, Counter[str]] = {p: Counter() for p in PRESENCE_FIELDS}
     sd_classes: Counter[int] = Counter()
     element_classes: dict[str, Counter[int]] = {"hd": Counter(), "gt": Counter()}
@@ -75,7 +91,7 @@ def summarize(out_dir: str | Path) -> dict[str, Any]:
     crs: dict[str, Any] = {}
     zero_sd = 0
     for path in shards:
-        table, md = _read_shard(path, columns=_SUMMARY_COLUMNS)
+        table, md = _read_shard(out_dir, path, columns=_SUMMARY_COLUMNS)
         metadata = metadata or md
         crs[md["log_id"]] = md["crs"]
         logs.update(table.column("log_id").to_pylist())
@@ -136,7 +152,7 @@ def find_frame(out_dir: str | Path, frame_index: int, log_id: str | None = None)
         ShardError: no such frame, or several logs hold one and ``log_id`` was not given.
     """
     out_dir = _folder(out_dir)
-    manifest = load_manifest(out_dir)
+    manifest = _manifest(out_dir)
     log_ids = sorted({e.log_id for e in manifest.shards.values()})
     if log_id is None:
         if len(log_ids) > 1:
@@ -149,11 +165,11 @@ def find_frame(out_dir: str | Path, frame_index: int, log_id: str | None = None)
         raise ShardError(
             f"{out_dir} holds no log {log_id!r}; its logs: {', '.join(log_ids[:10])}" + (" ..." if len(log_ids) > 10 else "")
         )
-    for path in _shards(out_dir):
-        entry = manifest.shards[path.name]
+    for path in _shards(manifest):
+        entry = manifest.shards[path]
         if entry.log_id != log_id or not entry.first_frame_index <= frame_index <= entry.last_frame_index:
             continue
-        table, md = _read_shard(path)
+        table, md = _read_shard(out_dir, path)
         rows = table.filter(pc.equal(table.column("frame_index"), pa.scalar(frame_index, pa.int32())))
         if rows.num_rows:
             enc = (md.get("sources", {}).get("satellite", {}) or {}).get("encoding")

@@ -40,6 +40,7 @@ from priorkit.geometry.polylines import resample_pieces
 from priorkit.priors.base import PRIOR_NAMES
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, ShardEntry, load_manifest
+from priorkit.storage import Location, ShardCache, is_uri, location
 
 __all__ = ["PriorDataset", "PriorIterableDataset", "collate_priors", "SourceDropout", "ENCODERS"]
 
@@ -192,6 +193,9 @@ class PriorDataset(Dataset):
         verify_sha256: check each shard's sha256 against the manifest the first time a process opens it
             (catches damage that decodes without error).
         cache_row_groups: decoded row groups kept per process.
+        shard_cache_dir, shard_cache_bytes: for a folder on an object store (``s3://...``), where downloaded
+            shards are kept (default ``~/.cache/priorkit/shards``) and how many bytes at most (least recently
+            used evicted): each shard is downloaded once, sha256-checked, then read locally.
 
     Raises:
         ShardError: no manifest, no shard, or (without ``skip_corrupt``) a shard whose footer cannot be read.
@@ -212,9 +216,17 @@ class PriorDataset(Dataset):
         format: str | None = None,
         verify_sha256: bool = True,
         cache_row_groups: int = 8,
+        shard_cache_dir: str | Path | None = None,
+        shard_cache_bytes: int = 4 << 30,
     ) -> None:
-        path = Path(root_or_manifest)
-        root = path.parent if path.is_file() or path.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) else path
+        if is_uri(str(root_or_manifest)):  # a folder on an object store: shards are downloaded as needed
+            text = str(root_or_manifest).rstrip("/")
+            root = text.rsplit("/", 1)[0] if text.rsplit("/", 1)[-1] in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) else text
+        else:
+            path = Path(root_or_manifest)
+            root = path.parent if path.is_file() or path.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) else path
+        self._folder = location(str(root))
+        self._shard_cache = ShardCache(self._folder, Path(shard_cache_dir) if shard_cache_dir else None, shard_cache_bytes)
         priors = tuple(priors)
         unknown = [p for p in priors if p not in PRIOR_NAMES]
         if unknown:
@@ -225,7 +237,7 @@ class PriorDataset(Dataset):
             raise ValueError(f"gt_points must be >= 2, got {gt_points}")
         if format not in (None, "parquet", "mcap"):
             raise ValueError(f"format must be 'parquet', 'mcap' or None, got {format!r}")
-        self.root = str(root)
+        self.root = self._folder.display()
         self.priors = priors
         self.max_polylines = max_polylines
         self.decode_images = decode_images
@@ -243,7 +255,7 @@ class PriorDataset(Dataset):
         window: dict[str, Any] | None = None
         for entry in entries:
             try:
-                shard, md = self._open_layout(root, entry)
+                shard, md = self._open_layout(self._folder, entry)
             except PriorkitError as exc:
                 if self.skip_corrupt and not isinstance(exc, SchemaError):
                     self.skipped.append((entry.name, None, str(exc)))
@@ -281,14 +293,20 @@ class PriorDataset(Dataset):
         return out
 
     @staticmethod
-    def _open_layout(root: Path, entry: ShardEntry) -> tuple[_Shard, dict[str, Any]]:
-        path = root / entry.name
-        if not path.is_file():
+    def _open_layout(where: Location, entry: ShardEntry) -> tuple[_Shard, dict[str, Any]]:
+        root = where.display()
+        path = where.display(entry.name)
+        if not where.is_file(entry.name):
             raise ShardError(f"shard {path} is listed in the manifest but missing; rerun `priorkit extract`")
         if entry.format == "mcap":
             from priorkit.shards.mcap import read_mcap_layout
 
-            layout = read_mcap_layout(path)
+            source = where.source(entry.name)
+            try:
+                layout = read_mcap_layout(source, where=path)
+            finally:
+                if not isinstance(source, str):
+                    source.close()
             md, rows = layout.metadata, layout.rows
         else:
             import pyarrow.parquet as pq
@@ -296,7 +314,12 @@ class PriorDataset(Dataset):
             from priorkit.shards.schema import read_metadata
 
             try:
-                meta = pq.read_metadata(path)
+                source = where.source(entry.name)
+                try:
+                    meta = pq.read_metadata(source)
+                finally:
+                    if not isinstance(source, str):
+                        source.close()
                 rows = tuple(meta.row_group(g).num_rows for g in range(meta.num_row_groups))
                 md = read_metadata(meta.schema.to_arrow_schema(), str(path))
             except PriorkitError:
@@ -343,7 +366,7 @@ class PriorDataset(Dataset):
             for s, shard in enumerate(self.shards):
                 if shard.format == "parquet":
                     try:
-                        out.extend(pq.read_table(shard.path, columns=["split"]).column("split").to_pylist())
+                        out.extend(pq.read_table(self._source(shard), columns=["split"]).column("split").to_pylist())
                     except Exception as exc:  # a damaged file can make pyarrow raise anything
                         raise ShardError(f"shard {shard.path}: its split column cannot be read ({exc}); "
                                          f"run `priorkit validate {self.root}`") from None
@@ -378,8 +401,11 @@ class PriorDataset(Dataset):
         s, g = self._units[unit]
         shard = self.shards[s]
         local = self._state()
+        file = self._local_file(shard)
         if self.verify_sha256 and shard.path not in local.verified:
-            if sha256_of_file(Path(shard.path)) != shard.sha256:
+            if file != shard.path:  # downloaded into the shard cache: checked against the sha256 as it came
+                pass
+            elif sha256_of_file(Path(file)) != shard.sha256:
                 raise ShardError(
                     f"{self._where(unit)}: the shard's sha256 does not match the manifest (the file is damaged); "
                     f"run `priorkit validate {self.root}` and re-extract it"
@@ -388,12 +414,12 @@ class PriorDataset(Dataset):
         if shard.format == "mcap":
             from priorkit.shards.mcap import read_mcap_shard
 
-            return read_mcap_shard(Path(shard.path), row_group=g)[0]
+            return read_mcap_shard(Path(file), row_group=g)[0]
         import pyarrow.parquet as pq
 
         pf = local.files.get(shard.path)
         if pf is None:
-            pf = pq.ParquetFile(shard.path, page_checksum_verification=True)
+            pf = pq.ParquetFile(file, page_checksum_verification=True)
             local.files[shard.path] = pf
             while len(local.files) > self._max_open_files:
                 local.files.popitem(last=False)
@@ -403,6 +429,17 @@ class PriorDataset(Dataset):
         for src in self.priors:
             columns += [f"{src}_points", f"{src}_class"] if src in _VECTOR else [src]
         return pf.read_row_group(g, columns=columns)
+
+    def _local_file(self, shard: _Shard) -> str:
+        """The local file of a shard: its own path, or its copy in the bounded shard cache (downloaded and
+        sha256-checked the first time, for a folder on an object store)."""
+        if self._folder.is_local:
+            return shard.path
+        return str(self._shard_cache.fetch(shard.name, shard.sha256, shard.format))
+
+    def _source(self, shard: _Shard) -> Any:
+        """What pyarrow opens to read a few columns of a shard: its path, or the remote object (range reads)."""
+        return shard.path if self._folder.is_local else self._folder.open_input(shard.name)
 
     def _block(self, unit: int) -> _Block:
         """The decoded row group ``unit`` (cached); ShardError naming shard and row group on failure."""

@@ -48,8 +48,9 @@ class PriorStore:
     """Random access to the frames of an output folder by (``log_id``, ``timestamp_ns``).
 
     Args:
-        root_or_manifest: the output folder of ``priorkit extract`` (a local path), or its ``_manifest.json``.
-        priors, max_polylines, decode_images, gt_points, verify_sha256: as for :class:`PriorDataset`
+        root_or_manifest: the output folder of ``priorkit extract`` (a local path or a URI), or its ``_manifest.json``.
+        priors, max_polylines, decode_images, gt_points, verify_sha256, shard_cache_dir, shard_cache_bytes: as for
+            :class:`PriorDataset`
             (a sample is the same dict).
         cache_row_groups: decoded row groups kept per process (LRU), at least 1.
         max_open_files: Parquet files kept open per process (LRU), at least 1.
@@ -74,6 +75,8 @@ class PriorStore:
         verify_sha256: bool = True,
         cache_row_groups: int = 8,
         max_open_files: int = 16,
+        shard_cache_dir: str | Path | None = None,
+        shard_cache_bytes: int = 4 << 30,
     ) -> None:
         if cache_row_groups < 1 or max_open_files < 1:
             raise ValueError(f"cache_row_groups and max_open_files must be >= 1, got {cache_row_groups}, {max_open_files}")
@@ -87,6 +90,8 @@ class PriorStore:
                 format="parquet",
                 verify_sha256=verify_sha256,
                 cache_row_groups=cache_row_groups,
+                shard_cache_dir=shard_cache_dir,
+                shard_cache_bytes=shard_cache_bytes,
             )
         except ShardError as exc:
             if "lists no parquet shard" in str(exc):
@@ -112,7 +117,7 @@ class PriorStore:
         rows: list[np.ndarray] = []
         for s, shard in enumerate(ds.shards):
             try:
-                pf = pq.ParquetFile(shard.path, page_checksum_verification=True)
+                pf = pq.ParquetFile(ds._source(shard), page_checksum_verification=True)
                 try:
                     table = pf.read(columns=_KEY_COLUMNS)
                 finally:
