@@ -388,6 +388,9 @@ class RunConfig:
     output: OutputConfig = OutputConfig()
     cache: CacheConfig = CacheConfig()
     path: Path | None = None
+    #: Inputs given as URIs: ``(local copy, URI)`` pairs (logs, OSM extract), copied once into the local
+    #: cache when the config loads (:func:`priorkit.storage.localize_input`); not part of the config hash.
+    remote_inputs: tuple[tuple[str, str], ...] = ()
 
     def replace(self, **changes: Any) -> "RunConfig":
         """A copy with some sections replaced (used by CLI overrides)."""
@@ -502,6 +505,7 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
     if "frames" not in raw:
         raise ConfigError(f"{where}: the [frames] section is required (source and logs)")
     sections: dict[str, Any] = {}
+    remote: list[tuple[str, str]] = []
     for name, cls in _SECTIONS.items():
         if name not in raw:
             continue
@@ -511,7 +515,14 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
         _reject_secrets(table, name, where)
         if name == "frames":
             table = dict(table)
-            table["logs"] = _expand_logs(table.get("logs", []), base, where)
+            table["logs"] = _expand_logs(table.get("logs", []), base, where, remote)
+        if name == "sd" and isinstance(table.get("osm"), str) and _is_uri(table["osm"]):
+            from priorkit.storage import localize_input
+
+            table = dict(table)
+            local = localize_input(table["osm"])
+            remote.append((str(local), table["osm"]))
+            table["osm"] = str(local)
         if name == "output" and isinstance(table.get("dir"), str) and not _is_uri(table["dir"]):
             table = dict(table)
             table["dir"] = str(Path(table["dir"]) if Path(table["dir"]).is_absolute() else base / table["dir"])
@@ -531,7 +542,7 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
             table["tiles"] = _resolve_local_tiles(table["tiles"], base)
             _check_tile_template(table["tiles"], where)
         sections[name] = _build(cls, table, name, where, base)
-    return RunConfig(path=path, **sections)
+    return RunConfig(path=path, remote_inputs=tuple(remote), **sections)
 
 
 def _is_uri(value: str) -> bool:
@@ -570,13 +581,21 @@ def _reject_secrets(table: dict[str, Any], section: str, where: str) -> None:
             )
 
 
-def _expand_logs(entries: Any, base: Path, where: str) -> list[Path]:
+def _expand_logs(entries: Any, base: Path, where: str, remote: list[tuple[str, str]] | None = None) -> list[Path]:
     if isinstance(entries, str):
         entries = [entries]
     if not isinstance(entries, list) or not all(isinstance(e, str) for e in entries):
         raise ConfigError(f"{where}: [frames] logs must be a list of paths or globs")
     paths: list[Path] = []
     for entry in entries:
+        if _is_uri(entry):  # a log (file or folder) on an object store: copied once into the local cache
+            from priorkit.storage import localize_input
+
+            local = localize_input(entry)
+            if remote is not None:
+                remote.append((str(local), entry))
+            paths.append(local)
+            continue
         pattern = entry if Path(entry).is_absolute() else str(base / entry)
         if glob.has_magic(pattern):
             matches = sorted(Path(p) for p in glob.glob(pattern))

@@ -786,6 +786,21 @@ def _download_file(fs: Any, path: str, dest: Path, uri: str) -> None:
         raise StorageError(f"cannot download {redact_uri(uri)} ({_short(exc)})") from None
 
 
+def ensure_inputs(config: Any) -> None:
+    """Make sure every input of ``config`` given as a URI (``config.remote_inputs``: local copy -> URI) is
+    in its local copy on this machine (a Ray worker on another node copies it here, once).
+
+    Raises:
+        StorageError: this machine's copy would land elsewhere (set ``PRIORKIT_CACHE_DIR`` alike on every
+            node), or the store cannot be read.
+    """
+    for local, uri in getattr(config, "remote_inputs", ()) or ():
+        got = localize_input(uri)
+        if Path(got) != Path(local):
+            raise StorageError(f"{redact_uri(uri)} was copied to {got} on this machine, not {local} as on the "
+                               "driver; set PRIORKIT_CACHE_DIR to the same folder on every node")
+
+
 class CacheStore:
     """A fetch cache kept on an object store (``[cache] dir = "s3://bucket/cache"``), mirrored locally.
 

@@ -223,11 +223,17 @@ def test_demo_with_inputs_cache_and_output_on_s3(s3, cfg, local_out, tmp_path):
     os.environ["PRIORKIT_CACHE_DIR"] = str(tmp_path / "pk-cache")
     try:
         remote_cfg = load_config(config)
-        assert remote_cfg.config_hash() == cfg.config_hash()
+        assert {u for _, u in remote_cfg.remote_inputs} == {
+            "s3://priors/demo-inputs/adcf7d18-0510-35b0-a2fa-b4cea13a6d76", "s3://priors/demo-inputs/pittsburgh.osm.pbf"}
+        assert all(Path(p).is_relative_to(tmp_path / "pk-cache") for p, _ in remote_cfg.remote_inputs)
         report = extract(remote_cfg, "s3://priors/runs/all-remote")
     finally:
         os.environ.pop("PRIORKIT_CACHE_DIR")
     assert report.ok and report.frames_written == 160
-    objects = all_objects("priors")
+    # The same rows as the local run (the config hash in the metadata differs: the logs are named by URI).
+    import pyarrow.parquet as pq
+
+    where = Location("s3://priors/runs/all-remote")
     for p in local_out.glob("*.parquet"):
-        assert objects[f"runs/all-remote/{p.name}"] == p.read_bytes()
+        with where.reading(p.name) as got:
+            assert pq.read_table(got).equals(pq.read_table(p)), p.name

@@ -46,6 +46,20 @@ def fetch(
     from priorkit.fetch import fetch_overpass, fetch_tiles, plan_tiles
 
     summary = FetchSummary()
+    store = config.cache.store()
+    if store.remote is not None:  # [cache] dir on an object store: start from what other machines fetched
+        store.pull()
+    try:
+        return _fetch(config, token, progress, summary)
+    finally:
+        if store.remote is not None:  # and share what this fetch added (also after an error: it is whole)
+            store.push()
+
+
+def _fetch(config: RunConfig, token: str | None, progress: Any, summary: "FetchSummary") -> "FetchSummary":
+    from priorkit.errors import AuthError
+    from priorkit.fetch import fetch_overpass, fetch_tiles, plan_tiles
+
     for item in iter_log_frames(config):
         if isinstance(item, PriorkitError):
             summary.failures.append({"what": "log", "error": str(item)})

@@ -33,7 +33,7 @@ from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, resul
 from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_stem
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import read_osm_roads
-from priorkit.storage import LOCK_NAME, Location, OutputLock, location
+from priorkit.storage import LOCK_NAME, Location, OutputLock, ensure_inputs, location
 
 __all__ = ["extract", "ExtractReport"]
 
@@ -120,6 +120,9 @@ def extract(
     out = location(out_dir)
     if executor not in ("local", "ray"):
         raise ConfigError(f"executor must be \"local\" or \"ray\", got {executor!r}")
+    ensure_inputs(config)
+    if config.cache.uri is not None:  # the shared cache on an object store: bring the local mirror up to date
+        config.cache.store().pull()
     if config.sd is not None and config.sd.osm is not None:
         # A missing or broken extract fails the run once, up front.
         read_osm_roads(config.sd.osm, config.sd.max_missing_node_fraction)

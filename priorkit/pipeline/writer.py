@@ -105,6 +105,12 @@ class ShardWriter:
     def __init__(self, config: RunConfig, out_dir: "str | Path | Location", frames_by_log: dict[str, LogFrames] | None = None) -> None:
         self.config = config
         self.out_dir = location(out_dir)
+        if frames_by_log is None:  # a Ray worker, perhaps on another machine: inputs and cache come to it
+            from priorkit.storage import ensure_inputs
+
+            ensure_inputs(config)
+            if config.cache.uri is not None:
+                config.cache.store().pull()
         self.frames_by_log = dict(frames_by_log or {})
         self._log_id: str | None = None
         self._extractor: LogExtractor | PriorkitError | None = None
