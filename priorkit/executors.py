@@ -2,8 +2,8 @@
 
 Local workers are forked after the run's OSM extract is parsed and every log's frames are read, so
 each inherits them (copy-on-write) instead of reading them again; the shard tasks of all logs share one
-pool. On Ray (extra ``ray``), the shard tasks of a whole run form one Ray Data dataset mapped by a pool of
-stateful workers. Either way a worker builds a log's sources once and keeps them while that log's shards
+pool. On Ray (extra ``ray``), each shard is one Ray task (retried by Ray where its worker process or node
+dies); each worker process keeps a log's sources between tasks. Either way a worker builds a log's sources once and keeps them while that log's shards
 come. Results come back as they finish; which shard a frame lands in never depends on the number or kind
 of workers.
 """
@@ -72,25 +72,50 @@ def run_on_ray(
     constructor_args: tuple[Any, ...],
     workers: int,
     address: str | None = None,
+    max_retries: int = 3,
 ) -> Iterator[dict[str, Any]]:
-    """Map ``worker_cls(*constructor_args)`` over ``rows`` with Ray Data; yields the output rows.
+    """Run one Ray task per row (``worker_cls(*constructor_args)(row)`` in a worker process); yields the
+    output rows as tasks finish.
 
-    ``workers``: concurrent worker actors (each builds a log's sources once and keeps them). Joins the
-    cluster at ``address`` (or ``RAY_ADDRESS``), else starts a local one.
+    Plain Ray tasks, not Ray Data: a shard is a task of its own (one CPU), so a worker process or node
+    that dies takes only the shards it was running with it, and Ray runs each of them again
+    (``max_retries``: system failures only; a shard's own error is a result, never retried). Each worker
+    process keeps one ``worker_cls`` instance per constructor arguments (built on its first task), so a
+    log's sources are built once per process, not per shard. ``workers``: at most this many tasks in
+    flight (the rest wait in the driver). Joins the cluster at ``address`` (or ``RAY_ADDRESS``), else starts
+    a local one.
 
     Raises:
         ConfigError: Ray is not installed (``pip install 'priorkit[ray]'``).
     """
     try:
         import ray
-        import ray.data
     except ImportError:
         raise ConfigError("the ray executor needs Ray: pip install 'priorkit[ray]'") from None
     if not ray.is_initialized():
         ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    context = ray.data.DataContext.get_current()
-    context.enable_progress_bars = False
-    context.print_on_execution_start = False
-    dataset = ray.data.from_items(rows, override_num_blocks=max(1, min(len(rows), 4 * max(1, workers))))
-    mapped = dataset.map(worker_cls, fn_constructor_args=constructor_args, concurrency=max(1, workers), num_cpus=1)
-    yield from mapped.iter_rows()
+    task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(_ray_task)
+    args_ref = ray.put((worker_cls, constructor_args))
+    pending = list(rows)
+    in_flight: list[Any] = []
+    limit = max(1, workers)
+    while pending or in_flight:
+        while pending and len(in_flight) < limit:
+            in_flight.append(task.remote(args_ref, pending.pop(0)))
+        done, in_flight = ray.wait(in_flight, num_returns=1)
+        for ref in done:
+            yield ray.get(ref)
+
+
+_RAY_WORKERS: dict[int, Any] = {}
+
+
+def _ray_task(args: tuple[type, tuple[Any, ...]], row: dict[str, Any]) -> dict[str, Any]:
+    """One task on a Ray worker: the process's worker instance (built once) applied to one row."""
+    worker_cls, constructor_args = args
+    key = hash((worker_cls.__qualname__, repr(constructor_args)))
+    worker = _RAY_WORKERS.get(key)
+    if worker is None:
+        _RAY_WORKERS.clear()  # one run at a time per process
+        worker = _RAY_WORKERS[key] = worker_cls(*constructor_args)
+    return worker(row)

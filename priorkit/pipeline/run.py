@@ -30,7 +30,7 @@ from priorkit.pipeline.outdir import (
     write_twin,
 )
 from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, result_from_row, set_local_writer
-from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_stem
+from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_file_name, shard_stem
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm import read_osm_roads
 from priorkit.storage import LOCK_NAME, Location, OutputLock, ensure_inputs, location
@@ -207,6 +207,13 @@ def _extract_locked(
                 report.repaired.append(stem)
             elif status == "incomplete":
                 report.redone_incomplete.append(stem)
+            if executor == "ray" and status in ("damaged", "incomplete", "missing"):
+                # A Ray task run again adopts the files an earlier attempt finished: leave none of older runs.
+                for fmt in ("parquet", "mcap"):
+                    for fmts in ((fmt,), ("parquet", fmt)):
+                        name = shard_file_name(frames.log_id, shard_index, fmt, fmts)
+                        if (present is None and out_dir.is_file(name)) or (present is not None and name in present):
+                            out_dir.delete(name)
             tasks.append((frames.log_id, shard_index, positions))
             pending = True
         if pending:

@@ -149,10 +149,37 @@ class ShardWriter:
         return write_shard(extractor, self.out_dir, shard_index, np.asarray(positions, dtype=np.int64))
 
     def __call__(self, row: dict[str, Any]) -> dict[str, Any]:
-        """The Ray Data map function: a task row in, a JSON result row out."""
+        """The Ray task body: a task row in, a JSON result row out.
+
+        A task Ray runs again (its worker process or node died) first looks for the files of its shard: if
+        an earlier attempt finished them (the driver removed every stale file of a shard it redoes before
+        the run, so any file there now is this run's), their entries are returned and nothing is written
+        twice. A half-written file cannot be there: each is one atomic rename or one completed upload.
+        """
         single_threaded_worker()
-        result = self.write(row["log_id"], int(row["shard_index"]), row["positions"], row["entry"])
+        log_id, shard_index = row["log_id"], int(row["shard_index"])
+        result = self.finished(log_id, shard_index)
+        if result is None:
+            result = self.write(log_id, shard_index, row["positions"], row["entry"])
         return {"result": json.dumps(result_to_json(result))}
+
+    def finished(self, log_id: str, shard_index: int) -> ShardResult | None:
+        """The result of a shard whose every file is already in the folder, whole and this run's, else None."""
+        from priorkit.pipeline.outdir import _entry_from_file
+
+        entries = []
+        formats = tuple(self.config.output.format)
+        for fmt in formats:
+            name = shard_file_name(log_id, shard_index, fmt, formats)
+            if not self.out_dir.is_file(name):
+                return None
+            with self.out_dir.reading(name) as path:
+                entry = _entry_from_file(path, fmt, self.config.config_hash(), log_id, shard_index, name)
+            if entry is None:
+                return None
+            entries.append(entry)
+        log.info("shard %s/%d: finished by an earlier attempt of this task; not written again", log_id, shard_index)
+        return ShardResult(log_id, shard_index, tuple(entries), frames=entries[0].frames)
 
 
 _WRITER: ShardWriter | None = None  # the driver's writer, inherited by forked local workers

@@ -1,0 +1,126 @@
+"""A 2-node Ray cluster on this machine (``ray.cluster_utils.Cluster``: a head and a second node, one CPU
+each, each its own raylet process tree) extracting the demo into a loopback S3 server; and the worker
+process running a shard on the second node killed (SIGKILL) in the middle of a run: Ray runs that task
+again, the run completes, every shard once, the bytes those of the local executor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from priorkit import extract, load_config
+from priorkit.shards.manifest import MANIFEST_NAME, load_manifest
+from priorkit.shards.validate import validate_dir
+from priorkit.storage import Location
+
+sys.path.insert(0, str(Path(__file__).parent))
+from s3server import all_objects, make_bucket, s3_server  # noqa: E402
+
+ROOT = Path(__file__).parents[1]
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    cfg = load_config(ROOT / "examples/pittsburgh/demo.toml")
+    cfg = cfg.replace(output=dataclasses.replace(cfg.output, frames_per_shard=20))
+    local = tmp_path_factory.mktemp("local") / "demo"
+    assert extract(cfg, local, workers=2).ok
+    with s3_server():
+        make_bucket("cluster")
+        cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+        try:
+            yield cfg, local, cluster, ray
+        finally:
+            ray.shutdown()
+            cluster.shutdown()
+
+
+def _same_bytes(uri_prefix: str, local: Path) -> None:
+    objects = all_objects("cluster")
+    shards = sorted(p.name for p in local.glob("*.parquet"))
+    got = sorted(k[len(uri_prefix):] for k in objects if k.startswith(uri_prefix) and k.endswith(".parquet"))
+    assert got == shards
+    for name in shards:
+        assert objects[uri_prefix + name] == (local / name).read_bytes(), name
+
+
+def test_two_nodes_write_the_local_executors_bytes_and_survive_a_lost_node(setup):
+    cfg, local, cluster, ray = setup
+    second = cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+
+    report = extract(cfg, "s3://cluster/run", executor="ray", workers=2, ray_address=cluster.address)
+    assert report.ok and report.frames_written == 160 and len(report.written) == 8
+    _same_bytes("run/", local)
+    assert validate_dir("s3://cluster/run").ok
+
+    # Kill the second node's busy worker process while a shard runs in it: Ray runs that task again.
+    done: dict[str, object] = {}
+
+    def run() -> None:
+        done["report"] = extract(cfg, "s3://cluster/fault", executor="ray", workers=2, ray_address=cluster.address)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    where = Location("s3://cluster/fault")
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # the first shard recorded: the run is under way on both nodes
+        if where.is_file(MANIFEST_NAME) and load_manifest("s3://cluster/fault").shards:
+            break
+        time.sleep(0.05)
+    raylet = second.all_processes["raylet"][0].process.pid
+    killed = []
+    while time.monotonic() < deadline and not killed:
+        for pid in _children(raylet):
+            if _cmdline(pid).startswith("ray::_ray_task"):
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+        time.sleep(0.02)
+    listed_before = len(load_manifest("s3://cluster/fault").shards)
+    assert killed, "no shard task was seen running on the second node"
+    thread.join(timeout=120)
+    assert not thread.is_alive()
+    fault = done["report"]
+    assert listed_before < 8, "the node was killed after the run had finished: nothing was tested"
+    assert fault.ok and fault.failures == [], fault.failures
+    manifest = load_manifest("s3://cluster/fault")
+    assert sorted(manifest.shards) == sorted(p.name for p in local.glob("*.parquet"))
+    assert sum(e.frames for e in manifest.shards.values()) == 160
+    _same_bytes("fault/", local)
+    assert validate_dir("s3://cluster/fault").ok
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            if ppid == pid:
+                out.append(int(entry))
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return fh.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
