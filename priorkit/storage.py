@@ -816,10 +816,16 @@ class CacheStore:
       (pull: what the mirror lacks or holds at another size; push: what the store lacks or holds at another
       size).
 
+    - :meth:`has(key) <has>`: whether the store holds ``key`` (one listing per folder, kept for the
+      process: a tile lookup costs no request of its own).
+
     With a plain path for ``[cache] dir`` the mirror *is* the cache and every call is local.
+    :func:`register_cache` makes a store known to the readers of this process (the tile cache asks
+    :func:`cache_for` on a local miss).
     """
 
     def __init__(self, uri: str | Path | None, local_dir: Path | None = None):
+        self._listings: dict[str, dict[str, int]] = {}
         self.uri = None if uri is None or not is_uri(os.fspath(uri)) else os.fspath(uri)
         if self.uri is None:
             self.local_dir = Path(local_dir if local_dir is not None else (uri or ".priorkit-cache"))
@@ -833,6 +839,26 @@ class CacheStore:
         if self.remote is not None and not path.exists() and self.remote.is_file(key):
             self.remote.download(key, path)
         return path
+
+    def has(self, key: str) -> bool:
+        if self.remote is None:
+            return (self.local_dir / key).exists()
+        folder, _, name = key.rpartition("/")
+        listing = self._listings.get(folder)
+        if listing is None:
+            listing = self._listings[folder] = self.remote.list_files(folder, recursive=False)
+        return key in listing
+
+    def fetch(self, key: str) -> Path | None:
+        """The local file of ``key``, downloaded from the store where the mirror lacks it; None where
+        neither has it."""
+        path = self.local_dir / key
+        if path.exists():
+            return path
+        if self.remote is not None and self.has(key):
+            self.remote.download(key, path)
+            return path
+        return None
 
     def publish(self, key: str) -> None:
         if self.remote is not None:
@@ -875,6 +901,24 @@ class CacheStore:
 
     def __repr__(self) -> str:
         return f"CacheStore({redact_uri(self.uri) if self.uri else str(self.local_dir)!r})"
+
+
+_CACHES: dict[str, CacheStore] = {}
+
+
+def register_cache(store: CacheStore) -> None:
+    """Make a cache on an object store known to this process's cache readers (no-op for a local one)."""
+    if store.remote is not None:
+        _CACHES[str(store.local_dir.absolute())] = store
+
+
+def cache_for(path: Path) -> tuple[CacheStore, str] | None:
+    """The registered remote cache whose local mirror holds ``path``, and ``path``'s key in it."""
+    text = str(Path(path).absolute())
+    for root, store in _CACHES.items():
+        if text.startswith(root + os.sep):
+            return store, Path(text).relative_to(root).as_posix()
+    return None
 
 
 class ShardCache:

@@ -237,3 +237,41 @@ def test_demo_with_inputs_cache_and_output_on_s3(s3, cfg, local_out, tmp_path):
     for p in local_out.glob("*.parquet"):
         with where.reading(p.name) as got:
             assert pq.read_table(got).equals(pq.read_table(p)), p.name
+
+
+def test_tile_cache_on_s3_filled_by_one_fetch_read_by_another_machine(s3, tmp_path):
+    """`priorkit fetch` on one machine fills a tile cache in the bucket; an extract elsewhere (a fresh local
+    mirror) reads the tiles it needs from there, one download each, no tile server request."""
+    from servers import TileServer
+
+    from priorkit.pipeline.fetch import fetch
+
+    with TileServer() as server:
+        def config(mirror: Path, cache: str) -> Path:
+            text = DEMO.read_text().replace('"data/', f'"{DEMO.parent}/data/').replace(
+                'dir = ".priorkit-cache"', f'dir = "{cache}"' + (f'\nlocal_dir = "{mirror}"' if "://" in cache else ""))
+            text = text.replace("# [satellite] is opt-in", f'[satellite]\ntiles = "{server.template(False)}"\n'
+                                'encoding = "png"\ntile_size_px = 256\nrequests_per_second = 1000.0\n#')
+            path = mirror.parent / f"{mirror.name}.toml"
+            path.write_text(text)
+            return path
+
+        first = load_config(config(tmp_path / "machine-a", "s3://priors/tilecache"))
+        summary = fetch(first)
+        assert not summary.failures, summary.failures
+        requests = len(server.log)
+        assert requests > 0
+        uploaded = [k for k in Location("s3://priors/tilecache").list_files() if k.endswith(".png")]
+        assert len(uploaded) == requests
+        second = load_config(config(tmp_path / "machine-b", "s3://priors/tilecache"))
+        report = extract(second, tmp_path / "out-b")
+        assert report.ok and report.presence["satellite"] == {"present": 160}
+        assert len(server.log) == requests  # nothing asked of the tile server
+        mirrored = list((tmp_path / "machine-b").rglob("*.png"))
+        assert 0 < len(mirrored) <= len(uploaded)
+        # The same shards as a run whose cache is a local folder filled by the same fetch.
+        local_cache = load_config(config(tmp_path / "machine-c", str(tmp_path / "machine-a")))
+        report_c = extract(local_cache, tmp_path / "out-c")
+        assert report_c.ok
+        for p in (tmp_path / "out-c").glob("*.parquet"):
+            assert (tmp_path / "out-b" / p.name).read_bytes() == p.read_bytes()

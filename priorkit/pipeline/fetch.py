@@ -47,8 +47,11 @@ def fetch(
 
     summary = FetchSummary()
     store = config.cache.store()
-    if store.remote is not None:  # [cache] dir on an object store: start from what other machines fetched
-        store.pull()
+    if store.remote is not None:  # [cache] dir on an object store: what other machines fetched counts
+        from priorkit.storage import register_cache
+
+        register_cache(store)
+        store.pull("osm")
     try:
         return _fetch(config, token, progress, summary)
     finally:

@@ -121,8 +121,8 @@ def extract(
     if executor not in ("local", "ray"):
         raise ConfigError(f"executor must be \"local\" or \"ray\", got {executor!r}")
     ensure_inputs(config)
-    if config.cache.uri is not None:  # the shared cache on an object store: bring the local mirror up to date
-        config.cache.store().pull()
+    if config.cache.uri is not None:  # the shared cache on an object store: tiles come on demand, OSM now
+        _use_remote_cache(config)
     if config.sd is not None and config.sd.osm is not None:
         # A missing or broken extract fails the run once, up front.
         read_osm_roads(config.sd.osm, config.sd.max_missing_node_fraction)
@@ -246,6 +246,16 @@ def _extract_locked(
     manifest.save(out_dir)
     report.presence = _presence_over(manifest, set(run_logs))
     return report
+
+
+def _use_remote_cache(config: RunConfig) -> None:
+    """Register the cache on an object store with this process's readers (tiles download as they are
+    looked up) and bring its OSM entries (Overpass areas, road caches) into the local mirror."""
+    from priorkit.storage import register_cache
+
+    store = config.cache.store()
+    register_cache(store)
+    store.pull("osm")
 
 
 def _convert(state: "_RunState", source: ShardEntry, missing: list[str]) -> bool:

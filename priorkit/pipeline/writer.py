@@ -110,7 +110,9 @@ class ShardWriter:
 
             ensure_inputs(config)
             if config.cache.uri is not None:
-                config.cache.store().pull()
+                from priorkit.pipeline.run import _use_remote_cache
+
+                _use_remote_cache(config)
         self.frames_by_log = dict(frames_by_log or {})
         self._log_id: str | None = None
         self._extractor: LogExtractor | PriorkitError | None = None

@@ -971,12 +971,22 @@ class TileCache:
         return self.root / str(z) / str(x) / name
 
     def status(self, z: int, x: int, y: int) -> str:
-        """"cached", "not_found" (a recorded 404) or "missing", from file presence only (no hashing)."""
+        """"cached", "not_found" (a recorded 404) or "missing", from file presence only (no hashing).
+
+        With ``[cache] dir`` on an object store, an entry the local mirror lacks is looked up in the store's
+        listing (nothing downloaded)."""
         p = self.path(z, x, y)
         if p.is_file() and p.with_name(p.name + ".sha256").is_file():
             return "cached"
         if p.with_name(p.name + ".404").is_file():
             return "not_found"
+        remote = _remote_cache(p)
+        if remote is not None:
+            store, key = remote
+            if store.has(key) and store.has(key + ".sha256"):
+                return "cached"
+            if store.has(key + ".404"):
+                return "not_found"
         return "missing"
 
     def lookup(self, z: int, x: int, y: int) -> bytes | str:
@@ -986,6 +996,11 @@ class TileCache:
             CacheError: the entry's bytes do not match its sha256.
         """
         p = self.path(z, x, y)
+        remote = _remote_cache(p) if not p.is_file() else None
+        if remote is not None:  # the cache on an object store: this entry downloaded once into the mirror
+            store, key = remote
+            for suffix in (".sha256", "", ".404"):
+                store.fetch(key + suffix)
         try:
             data = p.read_bytes()
             digest = p.with_name(p.name + ".sha256").read_text().strip()
@@ -1080,6 +1095,13 @@ class TileCache:
             yield removed
         finally:
             os.close(fd)  # releases the lock
+
+
+def _remote_cache(path: Path) -> Any:
+    """(store, key) where ``path`` lies in the local mirror of a cache on an object store, else None."""
+    from priorkit.storage import cache_for
+
+    return cache_for(path)
 
 
 def _safe(part: str) -> str:
