@@ -275,3 +275,39 @@ def test_tile_cache_on_s3_filled_by_one_fetch_read_by_another_machine(s3, tmp_pa
         assert report_c.ok
         for p in (tmp_path / "out-c").glob("*.parquet"):
             assert (tmp_path / "out-b" / p.name).read_bytes() == p.read_bytes()
+
+
+def test_both_formats_keep_the_folder_a_parquet_dataset(cfg, local_out, tmp_path):
+    """Beside Parquet, MCAP shards go under _mcap/: every other top-level name starts with _ or ., so
+    pyarrow reads the folder as one dataset; an MCAP-only output keeps them at the top."""
+    import pyarrow.dataset as ds
+
+    both = cfg.replace(output=dataclasses.replace(cfg.output, format=("parquet", "mcap")))
+    out = tmp_path / "both"
+    assert extract(both, out).ok
+    top = sorted(p.name for p in out.iterdir())
+    assert all(n.endswith(".parquet") or n[0] in "_." for n in top), top
+    assert sorted(p.name for p in (out / "_mcap").iterdir()) == sorted(p.name.replace(".parquet", ".mcap") for p in local_out.glob("*.parquet"))
+    assert ds.dataset(out).count_rows() == 160
+    assert validate_dir(out).ok
+    mcap_only = cfg.replace(output=dataclasses.replace(cfg.output, format=("mcap",)))
+    assert extract(mcap_only, tmp_path / "mcap").ok
+    assert len(list((tmp_path / "mcap").glob("*.mcap"))) == 4 and not (tmp_path / "mcap" / "_mcap").exists()
+
+
+def test_cli_on_s3_and_credentials_in_a_uri_are_never_shown(s3, cfg):
+    from typer.testing import CliRunner
+
+    from priorkit.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["extract", str(DEMO), "--out", "s3://priors/cli", "-q", "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["manifest"] == "s3://priors/cli/_manifest.json"
+    assert runner.invoke(app, ["validate", "s3://priors/cli"]).exit_code == 0
+    inspected = runner.invoke(app, ["inspect", "s3://priors/cli", "--json"])
+    assert inspected.exit_code == 0 and json.loads(inspected.stdout)["frames"] == 160
+    # A URI carrying credentials (discouraged, but seen): a failure names it redacted.
+    bad = runner.invoke(app, ["extract", str(DEMO), "--out", f"s3://{ACCESS_KEY}:{SECRET}@no-such-bucket/x"])
+    assert bad.exit_code != 0
+    assert SECRET not in bad.output and ACCESS_KEY not in bad.output
