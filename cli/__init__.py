@@ -311,7 +311,7 @@ def extract(
     elapsed = time.perf_counter() - start
     written = sorted({(e.log_id, e.shard_index) for e in report.written})
     converted = sorted({(e.log_id, e.shard_index) for e in report.converted})
-    adopted = sorted({name.rsplit(".", 1)[0] for name in report.adopted})
+    adopted = sorted({name.rsplit("/", 1)[-1].rsplit(".", 1)[0] for name in report.adopted})
     if as_json:
         _echo_json({
             "out_dir": redact_uri(out_dir),

@@ -290,6 +290,12 @@ def test_both_formats_keep_the_folder_a_parquet_dataset(cfg, local_out, tmp_path
     assert sorted(p.name for p in (out / "_mcap").iterdir()) == sorted(p.name.replace(".parquet", ".mcap") for p in local_out.glob("*.parquet"))
     assert ds.dataset(out).count_rows() == 160
     assert validate_dir(out).ok
+    from priorkit.shards.summary import summarize
+    from priorkit.torch import PriorDataset
+
+    assert summarize(out)["frames"] == 160
+    assert len(PriorDataset(out)) == 160 and len(PriorDataset(out, format="mcap")) == 160
+    assert PriorDataset(out, format="mcap")[17]["frame_index"] == PriorDataset(out)[17]["frame_index"]
     mcap_only = cfg.replace(output=dataclasses.replace(cfg.output, format=("mcap",)))
     assert extract(mcap_only, tmp_path / "mcap").ok
     assert len(list((tmp_path / "mcap").glob("*.mcap"))) == 4 and not (tmp_path / "mcap" / "_mcap").exists()

@@ -283,7 +283,7 @@ class PriorDataset(Dataset):
     def _choose(entries: list[ShardEntry], fmt: str | None) -> list[ShardEntry]:
         by_stem: dict[str, dict[str, ShardEntry]] = {}
         for e in entries:
-            by_stem.setdefault(e.name.rsplit(".", 1)[0], {})[e.format] = e
+            by_stem.setdefault(e.name.rsplit("/", 1)[-1].rsplit(".", 1)[0], {})[e.format] = e
         out = []
         for stem in sorted(by_stem):
             formats = by_stem[stem]
