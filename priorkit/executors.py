@@ -81,8 +81,8 @@ def run_on_ray(
     that dies takes only the shards it was running with it, and Ray runs each of them again
     (``max_retries``: system failures only; a shard's own error is a result, never retried). Each worker
     process keeps one ``worker_cls`` instance per constructor arguments (built on its first task), so a
-    log's sources are built once per process, not per shard. ``workers``: at most this many tasks in
-    flight (the rest wait in the driver). Joins the cluster at ``address`` (or ``RAY_ADDRESS``), else starts
+    log's sources are built once per process, not per shard. ``workers``: the tasks in flight are at most
+    twice this (the rest wait in the driver); Ray runs as many at once as the cluster has CPUs for. Joins the cluster at ``address`` (or ``RAY_ADDRESS``), else starts
     a local one.
 
     Raises:
@@ -98,7 +98,7 @@ def run_on_ray(
     args_ref = ray.put((worker_cls, constructor_args))
     pending = list(rows)
     in_flight: list[Any] = []
-    limit = max(1, workers)
+    limit = 2 * max(1, workers)  # each worker has its next shard queued: no idle round trip to the driver
     while pending or in_flight:
         while pending and len(in_flight) < limit:
             in_flight.append(task.remote(args_ref, pending.pop(0)))

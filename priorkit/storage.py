@@ -131,22 +131,27 @@ def filesystem_for(uri_or_path: str | os.PathLike[str]) -> tuple[Any, str]:
         region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
         key = ("s3", endpoint, region)
         path = (parts.netloc + parts.path).rstrip("/")
+        if endpoint is None and region is None:
+            try:
+                region = pafs.resolve_s3_region(parts.netloc)  # as FileSystem.from_uri does
+            except Exception as exc:
+                raise StorageError(f"cannot reach {redact_uri(text)} ({_short(exc)}); check the bucket "
+                                   "name and the AWS_* credentials in the environment") from None
+            key = ("s3", endpoint, region)
         with _FS_LOCK:
             fs = _FS_CACHE.get(key)
             if fs is None:
-                if endpoint is None and region is None:
-                    try:
-                        fs, _ = pafs.FileSystem.from_uri(f"s3://{parts.netloc}")  # resolves the bucket's region
-                    except Exception as exc:
-                        raise StorageError(f"cannot reach {redact_uri(text)} ({_short(exc)}); check the bucket "
-                                           "name and the AWS_* credentials in the environment") from None
-                    return fs, path
                 kwargs: dict[str, Any] = {}
                 if endpoint is not None:
                     kwargs["endpoint_override"] = endpoint
                 if region is not None:
                     kwargs["region"] = region
-                fs = pafs.S3FileSystem(**kwargs)
+                try:
+                    # Delayed open: an object smaller than a part goes up as one PutObject (not a
+                    # three-request multipart upload).
+                    fs = pafs.S3FileSystem(allow_delayed_open=True, **kwargs)
+                except TypeError:  # pyarrow < 15
+                    fs = pafs.S3FileSystem(**kwargs)
                 _FS_CACHE[key] = fs
         return fs, path
     try:
@@ -462,8 +467,19 @@ class Location:
             shutil.rmtree(staging, ignore_errors=True)
 
     def upload(self, local: Path, name: str) -> None:
-        """Copy the complete local file ``local`` to ``name`` in one upload."""
+        """Copy the complete local file ``local`` to ``name`` in one upload.
+
+        pyarrow's S3 stream commits what it holds when it is closed, even after an error, so nothing that
+        can fail runs while it is open: files up to 256 MiB are read whole first and written in one call
+        (one PutObject, or a multipart upload completed at close); larger ones are streamed.
+        """
         try:
+            size = local.stat().st_size
+            if size <= 256 << 20:
+                data = local.read_bytes()
+                with self._fs.open_output_stream(self.key(name)) as out:
+                    out.write(data)
+                return
             with open(local, "rb") as src, self._fs.open_output_stream(self.key(name)) as out:
                 while chunk := src.read(_CHUNK):
                     out.write(chunk)
