@@ -271,16 +271,6 @@ class Location:
 
         return self._info(name).type == pafs.FileType.File
 
-    def is_dir(self, name: str = "") -> bool:
-        import pyarrow.fs as pafs
-
-        info = self._info(name)
-        if info.type == pafs.FileType.Directory:
-            return True
-        if info.type == pafs.FileType.NotFound and not self.is_local:
-            return False
-        return False
-
     def size(self, name: str) -> int | None:
         """The file's size in bytes, None where it does not exist."""
         import pyarrow.fs as pafs
