@@ -58,10 +58,13 @@ def _same_bytes(uri_prefix: str, local: Path) -> None:
 
 def test_two_nodes_write_the_local_executors_bytes_and_survive_a_lost_node(setup):
     cfg, local, cluster, ray = setup
+    # The driver joins while the head is the only node, so it attaches to the head's raylet (both nodes
+    # share 127.0.0.1): killing the second node later cannot take the driver with it.
+    ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
     second = cluster.add_node(num_cpus=1)
     cluster.wait_for_nodes()
-    ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
     assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+    assert ray.get_runtime_context().get_node_id() != second.unique_id
 
     report = extract(cfg, "s3://cluster/run", executor="ray", workers=2, ray_address=cluster.address)
     assert report.ok and report.frames_written == 160 and len(report.written) == 8
@@ -124,3 +127,55 @@ def _cmdline(pid: int) -> str:
             return fh.read().replace(b"\0", b" ").decode(errors="replace")
     except OSError:
         return ""
+
+
+def _extract_while(cfg, uri: str, cluster, action) -> tuple[object, int]:
+    """Run a Ray extract into ``uri`` in a thread; once it has recorded its first shard, call ``action()``.
+    Returns the report and how many shards the manifest listed when ``action`` ran."""
+    done: dict[str, object] = {}
+
+    def run() -> None:
+        done["report"] = extract(cfg, uri, executor="ray", workers=2, ray_address=cluster.address)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    where = Location(uri)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if where.is_file(MANIFEST_NAME) and load_manifest(uri).shards:
+            break
+        time.sleep(0.05)
+    listed = len(load_manifest(uri).shards)
+    action()
+    thread.join(timeout=120)
+    assert not thread.is_alive()
+    return done["report"], listed
+
+
+def test_a_run_survives_losing_the_second_node(setup):
+    """The second node (its raylet and every worker on it) killed mid-run: its shard tasks run again on
+    the head; every shard once, the local executor's bytes."""
+    cfg, local, cluster, ray = setup
+    if not ray.is_initialized():
+        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    node = cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    assert ray.get_runtime_context().get_node_id() != node.unique_id
+    busy_before = []
+
+    def kill_node() -> None:
+        raylet = node.all_processes["raylet"][0].process.pid
+        deadline = time.monotonic() + 30
+        while not busy_before and time.monotonic() < deadline:  # a shard running there right now
+            busy_before.extend(p for p in _children(raylet) if _cmdline(p).startswith("ray::_ray_task"))
+            time.sleep(0.01)
+        cluster.remove_node(node, allow_graceful=False)
+
+    report, listed = _extract_while(cfg, "s3://cluster/node", cluster, kill_node)
+    assert listed < 8, "the node was killed after the run had finished: nothing was tested"
+    assert busy_before, "no shard task was running on the node when it was killed"
+    assert report.ok and report.failures == [], report.failures
+    manifest = load_manifest("s3://cluster/node")
+    assert sorted(manifest.shards) == sorted(p.name for p in local.glob("*.parquet"))
+    _same_bytes("node/", local)
+    assert validate_dir("s3://cluster/node").ok

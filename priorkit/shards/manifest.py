@@ -216,18 +216,26 @@ def _load_remote_manifest(where: "Location | str") -> Manifest:
     if loc.key().endswith("/" + MANIFEST_NAME) or loc.key().endswith("/" + LEGACY_MANIFEST_NAME):
         name = loc.key().rsplit("/", 1)[1]
         loc = Location(loc.uri.rstrip("/").rsplit("/", 1)[0])
-    try:
-        data = loc.read_bytes(name)
-    except FileNotFoundError:
+    # A run rewrites the manifest object after each shard. An object store replaces it atomically, but
+    # pyarrow reads an object as a size request then ranged reads: a rewrite in between gives a mix of two
+    # versions. Such a read does not parse; read again (a manifest that stays unparsable is corrupt).
+    for attempt in range(6):
         try:
-            data = loc.read_bytes(LEGACY_MANIFEST_NAME)
-            name = LEGACY_MANIFEST_NAME
+            data = loc.read_bytes(name)
         except FileNotFoundError:
-            raise ShardError(
-                f"{loc.display(MANIFEST_NAME)} does not exist; is {loc.display()} a priorkit output folder "
-                "(the --out of `priorkit extract`)?"
-            ) from None
-    try:
-        return Manifest.from_json(json.loads(data.decode("utf-8")))
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
-        raise ShardError(f"manifest {loc.display(name)} is corrupt ({exc}); rerun `priorkit extract` with --overwrite") from None
+            try:
+                data = loc.read_bytes(LEGACY_MANIFEST_NAME)
+                name = LEGACY_MANIFEST_NAME
+            except FileNotFoundError:
+                raise ShardError(
+                    f"{loc.display(MANIFEST_NAME)} does not exist; is {loc.display()} a priorkit output folder "
+                    "(the --out of `priorkit extract`)?"
+                ) from None
+        try:
+            return Manifest.from_json(json.loads(data.decode("utf-8")))
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
+            if attempt == 5:
+                raise ShardError(f"manifest {loc.display(name)} is corrupt ({exc}); rerun `priorkit extract` with "
+                                 "--overwrite") from None
+            time.sleep(0.05 * (attempt + 1))
+    raise AssertionError("unreachable")  # pragma: no cover
