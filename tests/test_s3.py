@@ -317,3 +317,18 @@ def test_cli_on_s3_and_credentials_in_a_uri_are_never_shown(s3, cfg):
     bad = runner.invoke(app, ["extract", str(DEMO), "--out", f"s3://{ACCESS_KEY}:{SECRET}@no-such-bucket/x"])
     assert bad.exit_code != 0
     assert SECRET not in bad.output and ACCESS_KEY not in bad.output
+
+
+def test_iterable_dataset_over_s3_in_dataloader_workers(s3, cfg, tmp_path):
+    """Two DataLoader workers stream a remote folder through one shared shard cache: every frame once."""
+    import torch
+
+    from priorkit.torch import PriorIterableDataset, collate_priors
+
+    uri = "s3://priors/runs/iter"
+    assert extract(cfg, uri).ok
+    ds = PriorIterableDataset(uri, shuffle=True, seed=3, shard_cache_dir=tmp_path / "cache")
+    loader = torch.utils.data.DataLoader(ds, batch_size=16, num_workers=2, collate_fn=collate_priors)
+    seen = [int(i) for batch in loader for i in batch["frame_index"]]
+    assert sorted(seen) == list(range(160))
+    assert len(list((tmp_path / "cache").glob("*.parquet"))) == 4  # the shared cache holds each shard once
