@@ -354,10 +354,13 @@ OUTPUT_FORMATS = ("parquet", "mcap")
 
 @dataclass(frozen=True)
 class OutputConfig:
-    """Shard output: formats written and frames per shard."""
+    """Shard output: formats written, frames per shard, and (optionally) where: ``dir``, a folder (relative
+    to the config file) or a URI (``s3://bucket/prefix``), used when ``--out`` is not given. Where the
+    output goes is not part of the config hash: the shards' bytes do not depend on it."""
 
     format: tuple[str, ...] = ("parquet",)
     frames_per_shard: int = 1000
+    dir: str | None = None
 
     def __post_init__(self) -> None:
         bad = [f for f in self.format if f not in OUTPUT_FORMATS]
@@ -371,9 +374,22 @@ class OutputConfig:
 
 @dataclass(frozen=True)
 class CacheConfig:
-    """The on-disk fetch cache (OSM from Overpass, tiles)."""
+    """The fetch cache (OSM from Overpass, tiles).
+
+    ``dir``: the local folder readers and writers use. ``[cache] dir`` in a config may also be a URI
+    (``s3://bucket/cache``): then ``uri`` holds it and ``dir`` is its local mirror (``[cache] local_dir``,
+    default under ``~/.cache/priorkit/mirror/``); ``priorkit fetch`` uploads what it adds, and every
+    extract worker downloads what it lacks (:class:`priorkit.storage.CacheStore`).
+    """
 
     dir: Path = Path(".priorkit-cache")
+    uri: str | None = None
+
+    def store(self) -> "Any":
+        """The :class:`priorkit.storage.CacheStore` of this cache (local-only where ``uri`` is None)."""
+        from priorkit.storage import CacheStore
+
+        return CacheStore(self.uri, self.dir) if self.uri else CacheStore(None, self.dir)
 
 
 @dataclass(frozen=True)
@@ -417,6 +433,9 @@ class RunConfig:
     cache: CacheConfig = CacheConfig()
     ego: EgoConfig = EgoConfig()
     path: Path | None = None
+    #: Inputs given as URIs: ``(local copy, URI)`` pairs (logs, OSM extract), copied once into the local
+    #: cache when the config loads (:func:`priorkit.storage.localize_input`); not part of the config hash.
+    remote_inputs: tuple[tuple[str, str], ...] = ()
 
     def replace(self, **changes: Any) -> "RunConfig":
         """A copy with some sections replaced (used by CLI overrides)."""
@@ -447,6 +466,7 @@ class RunConfig:
         sd = payload.get("sd")
         if isinstance(sd, dict) and isinstance(sd.get("osm"), list) and len(sd["osm"]) == 1:
             sd["osm"] = sd["osm"][0]  # one extract hashes as it did when [sd] osm was one path
+        payload["output"].pop("dir", None)  # where shards go is not what they are
         sat = payload.get("satellite")
         if isinstance(sat, dict):
             sat["tiles"] = _relative_tiles(sat["tiles"], base)
@@ -537,6 +557,7 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
     if "frames" not in raw:
         raise ConfigError(f"{where}: the [frames] section is required (source and logs)")
     sections: dict[str, Any] = {}
+    remote: list[tuple[str, str]] = []
     for name, cls in _SECTIONS.items():
         if name not in raw:
             continue
@@ -546,16 +567,36 @@ def config_from_dict(raw: dict[str, Any], path: Path | None = None) -> RunConfig
         _reject_secrets(table, name, where)
         if name == "frames":
             table = dict(table)
-            table["logs"] = _expand_logs(table.get("logs", []), base, where)
+            table["logs"] = _expand_logs(table.get("logs", []), base, where, remote)
         if name == "sd" and "osm" in table:
             table = dict(table)
-            table["osm"] = _expand_osm(table["osm"], base, where)
+            table["osm"] = _expand_osm(table["osm"], base, where, remote)
+        if name == "output" and isinstance(table.get("dir"), str) and not _is_uri(table["dir"]):
+            table = dict(table)
+            table["dir"] = str(Path(table["dir"]) if Path(table["dir"]).is_absolute() else base / table["dir"])
+        if name == "cache" and isinstance(table.get("dir"), str) and _is_uri(table["dir"]):
+            table = dict(table)  # the cache on an object store, mirrored in a local folder
+            table["uri"] = table.pop("dir")
+            if "local_dir" in table:
+                table["dir"] = table.pop("local_dir")
+            else:
+                from priorkit.storage import CacheStore
+
+                table["dir"] = str(CacheStore(table["uri"]).local_dir)
+        elif name == "cache" and "local_dir" in table:
+            raise ConfigError(f"{where}: [cache] local_dir is only for a cache dir given as a URI (s3://...)")
         if name == "satellite" and isinstance(table.get("tiles"), str):
             table = dict(table)
             table["tiles"] = _resolve_local_tiles(table["tiles"], base)
             _check_tile_template(table["tiles"], where)
         sections[name] = _build(cls, table, name, where, base)
-    return RunConfig(path=path, **sections)
+    return RunConfig(path=path, remote_inputs=tuple(remote), **sections)
+
+
+def _is_uri(value: str) -> bool:
+    from priorkit.storage import is_uri
+
+    return is_uri(value) and not value.lower().startswith("file://")
 
 
 def _resolve_local_tiles(tiles: str, base: Path) -> str:
@@ -588,13 +629,21 @@ def _reject_secrets(table: dict[str, Any], section: str, where: str) -> None:
             )
 
 
-def _expand_logs(entries: Any, base: Path, where: str) -> list[Path]:
+def _expand_logs(entries: Any, base: Path, where: str, remote: list[tuple[str, str]] | None = None) -> list[Path]:
     if isinstance(entries, str):
         entries = [entries]
     if not isinstance(entries, list) or not all(isinstance(e, str) for e in entries):
         raise ConfigError(f"{where}: [frames] logs must be a list of paths or globs")
     paths: list[Path] = []
     for entry in entries:
+        if _is_uri(entry):  # a log (file or folder) on an object store: copied once into the local cache
+            from priorkit.storage import localize_input
+
+            local = localize_input(entry)
+            if remote is not None:
+                remote.append((str(local), entry))
+            paths.append(local)
+            continue
         pattern = entry if Path(entry).is_absolute() else str(base / entry)
         if glob.has_magic(pattern):
             matches = sorted(Path(p) for p in glob.glob(pattern))
@@ -606,14 +655,23 @@ def _expand_logs(entries: Any, base: Path, where: str) -> list[Path]:
     return paths
 
 
-def _expand_osm(entries: Any, base: Path, where: str) -> list[str]:
-    """``[sd] osm``: a path, or a list of paths and globs (relative to ``base``; globs sorted, each must match)."""
+def _expand_osm(entries: Any, base: Path, where: str, remote: list[tuple[str, str]] | None = None) -> list[str]:
+    """``[sd] osm``: a path, or a list of paths, globs and URIs (paths relative to ``base``; globs sorted, each
+    must match; a URI is copied once into the local cache and its copy used, recorded in ``remote``)."""
     if isinstance(entries, str):
         entries = [entries]
     if not isinstance(entries, list) or not entries or not all(isinstance(e, str) for e in entries):
         raise ConfigError(f"{where}: [sd] osm must be a path or a non-empty list of paths or globs")
     paths: list[str] = []
     for entry in entries:
+        if _is_uri(entry):
+            from priorkit.storage import localize_input
+
+            local = localize_input(entry)
+            if remote is not None:
+                remote.append((str(local), entry))
+            paths.append(str(local))
+            continue
         pattern = entry if Path(entry).is_absolute() else str(base / entry)
         matches = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
         if not matches:

@@ -13,14 +13,15 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pyarrow.parquet as pq
 
 from priorkit.errors import PriorkitError
+
+if TYPE_CHECKING:
+    from priorkit.storage import Location
 
 __all__ = ["CARD_NAME", "render_card", "write_dataset_card", "licence_ids"]
 
@@ -54,25 +55,6 @@ def _size_category(n: int) -> str:
     return "10M<n<100M"
 
 
-def _ego_counts(out_dir: Path) -> dict[str, int]:
-    """Frames with the ego state, and without it per reason (v1.0 shards: no ego columns)."""
-    from priorkit.shards.summary import _shards
-
-    counts: dict[str, int] = {}
-    for path in _shards(out_dir):
-        if path.suffix != ".parquet":
-            continue
-        names = pq.read_schema(path).names
-        if "ego_absent_reason" not in names:
-            n = pq.read_metadata(path).num_rows
-            counts["absent: shards of schema v1.0"] = counts.get("absent: shards of schema v1.0", 0) + n
-            continue
-        for reason in pq.read_table(path, columns=["ego_absent_reason"]).column(0).to_pylist():
-            key = "present" if reason is None else f"absent: {reason}"
-            counts[key] = counts.get(key, 0) + 1
-    return counts
-
-
 def _yaml_str(text: str) -> str:
     return json.dumps(text, ensure_ascii=False)  # a JSON string is a YAML string
 
@@ -100,22 +82,21 @@ def _source_rows(sources: dict[str, Any]) -> list[str]:
     return rows
 
 
-def render_card(out_dir: str | Path) -> str:
-    """The dataset card (Markdown with YAML front matter) of an output folder.
+def render_card(out_dir: "str | Path | Location") -> str:
+    """The dataset card (Markdown with YAML front matter) of an output folder (a path or a URI).
 
     Raises:
         ShardError: no manifest, or a shard that cannot be read (as :func:`~priorkit.shards.summary.summarize`).
     """
     from priorkit.shards.summary import summarize
 
-    out_dir = Path(out_dir)
     s = summarize(out_dir)
     attribution = list(s.get("attribution") or [])
     licences = licence_ids(attribution)
     logs = list(s["logs"])
     kinds = sorted({(d or {}).get("kind", "") for d in [(s.get("sources") or {}).get("frames")] if d})
     pretty = f"priorkit map priors: {s['frames']} frames of {len(logs)} log(s)" + (f" ({', '.join(kinds)})" if kinds else "")
-    ego = _ego_counts(out_dir)
+    ego = s.get("ego_state") or {}
     lines = [
         "---",
         f"pretty_name: {_yaml_str(pretty)}",
@@ -202,17 +183,16 @@ def render_card(out_dir: str | Path) -> str:
     return "\n".join(lines)
 
 
-def write_dataset_card(out_dir: str | Path) -> Path | None:
-    """Write :func:`render_card` to ``out_dir/_dataset_card.md`` (atomically); None, with a WARNING, where it
-    cannot be made (a card never fails a run)."""
-    out_dir = Path(out_dir)
+def write_dataset_card(out_dir: "str | Path | Location") -> str | None:
+    """Write :func:`render_card` to ``out_dir/_dataset_card.md`` (a local file atomically, an object in one
+    upload); returns where it went (redacted), or None, with a WARNING, where it cannot be made (a card
+    never fails a run)."""
+    from priorkit.storage import location
+
+    where = location(out_dir)
     try:
-        text = render_card(out_dir)
-        path = out_dir / CARD_NAME
-        tmp = out_dir / f".tmp-{os.getpid()}-{CARD_NAME}"
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-        return path
+        where.write_bytes(CARD_NAME, render_card(where).encode("utf-8"))
+        return where.display(CARD_NAME)
     except (PriorkitError, OSError) as exc:
-        log.warning("no dataset card written into %s: %s", out_dir, exc)
+        log.warning("no dataset card written into %s: %s", where.display(), exc)
         return None
