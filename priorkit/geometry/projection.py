@@ -24,6 +24,8 @@ from priorkit.errors import ConfigError
 __all__ = [
     "LogCRS",
     "AV2_CITY_ORIGINS",
+    "AV2_CITY_NAMES",
+    "av2_city_code",
     "NUSCENES_ORIGINS",
     "av2_city_crs",
     "transverse_mercator_crs",
@@ -31,15 +33,48 @@ __all__ = [
     "utm_epsg",
 ]
 
-#: Argoverse 2 city origins (lat, lon) and UTM zones, from av2-api ``src/av2/geometry/utm.py``.
+#: Argoverse 2 city origins (lat, lon) and UTM zones, from av2-api ``src/av2/geometry/utm.py`` (av2 0.3.6:
+#: ``CITY_ORIGIN_LATLONG_DICT`` and ``UTM_ZONE_MAP``; pinned against the installed package by
+#: tests/geometry/test_av2_cities.py). Earlier priorkit WDC's longitude read -77.0355764, 6.2 m west of
+#: the package's origin.
 AV2_CITY_ORIGINS: dict[str, tuple[float, float, int]] = {
     "ATX": (30.27464237939507, -97.7404457407424, 14),
     "DTW": (42.29993066912924, -83.17555750783717, 17),
     "MIA": (25.77452579915163, -80.19656914449405, 17),
     "PAO": (37.416065, -122.13571963362166, 10),
     "PIT": (40.44177902989321, -80.01294377242584, 17),
-    "WDC": (38.889377, -77.0355764, 18),
+    "WDC": (38.889377, -77.0355047439081, 18),
 }
+
+#: The city names that Argoverse 2 motion-forecasting scenarios carry (their ``city`` column) and the map
+#: archives' city codes.
+AV2_CITY_NAMES: dict[str, str] = {
+    "austin": "ATX",
+    "dearborn": "DTW",
+    "miami": "MIA",
+    "palo-alto": "PAO",
+    "pittsburgh": "PIT",
+    "washington-dc": "WDC",
+}
+
+
+def av2_city_code(city: str) -> str:
+    """An Argoverse 2 city code (``"PIT"``) from a code in any case or a scenario's city name (``"palo-alto"``).
+
+    Raises:
+        ConfigError: the name is none of the six cities (the message lists them).
+    """
+    key = str(city).strip()
+    if key.upper() in AV2_CITY_ORIGINS:
+        return key.upper()
+    code = AV2_CITY_NAMES.get(key.lower().replace("_", "-").replace(" ", "-"))
+    if code is None:
+        raise ConfigError(
+            f"unknown Argoverse 2 city {city!r}; known cities: "
+            + ", ".join(f"{c} ({n})" for n, c in sorted(AV2_CITY_NAMES.items(), key=lambda kv: kv[1]))
+        )
+    return code
+
 
 #: nuScenes map origins (lat, lon), from nuscenes-devkit ``export_poses.py`` REFERENCE_COORDINATES.
 NUSCENES_ORIGINS: dict[str, tuple[float, float]] = {
@@ -145,12 +180,15 @@ def utm_epsg(zone: int, north: bool = True) -> str:
 
 
 def av2_city_crs(city: str) -> LogCRS:
-    """The Argoverse 2 city frame: UTM of the city's zone minus the UTM of the city origin."""
-    key = city.upper()
-    if key not in AV2_CITY_ORIGINS:
-        raise ConfigError(
-            f"unknown Argoverse 2 city {city!r}; known cities: {', '.join(sorted(AV2_CITY_ORIGINS))}"
-        )
+    """The Argoverse 2 city frame: UTM of the city's zone minus the UTM of the city origin.
+
+    ``city``: a code (``"PIT"``, any case) or a scenario's city name (``"pittsburgh"``). Cached per city.
+    """
+    return _av2_city_crs(av2_city_code(city))
+
+
+@functools.lru_cache(maxsize=16)
+def _av2_city_crs(key: str) -> LogCRS:
     lat, lon, zone = AV2_CITY_ORIGINS[key]
     crs = utm_epsg(zone, north=lat >= 0)
     ox, oy = _to_projected(crs).transform(lon, lat)
