@@ -152,17 +152,21 @@ class EgoWindow:
         }
 
 
-FRAME_SOURCES = ("av2", "nuscenes", "gps", "lanes")
-DEFAULT_RATE_HZ = {"av2": 10.0, "nuscenes": None, "gps": None, "lanes": None}
+FRAME_SOURCES = ("av2", "av2-scenario", "nuscenes", "gps", "lanes")
+DEFAULT_RATE_HZ = {"av2": 10.0, "av2-scenario": None, "nuscenes": None, "gps": None, "lanes": None}
+#: ``[frames] ego_track`` of ``av2-scenario``: the AV's own track, or the scenario's focal track.
+EGO_TRACKS = ("av", "focal")
 
 
 @dataclass(frozen=True)
 class FramesConfig:
     """Where frames come from.
 
-    ``source``: av2 | nuscenes | gps | lanes. ``logs``: resolved log paths (globs expanded). ``rate_hz``:
-    frame rate; None means the source's default (Argoverse 2: 10 Hz; nuScenes: its keyframes; GPS logs:
-    every row). ``city``: Argoverse 2 city code where the map archive's name does not give it.
+    ``source``: av2 | av2-scenario | nuscenes | gps | lanes. ``logs``: resolved log paths (globs expanded).
+    ``rate_hz``: frame rate; None means the source's default (Argoverse 2: 10 Hz; forecasting scenarios:
+    every 100 ms timestep; nuScenes: its keyframes; GPS logs: every row). ``city``: Argoverse 2 city code
+    where the map archive's name does not give it. ``ego_track``: ``av2-scenario`` frames follow the AV's
+    track (``"av"``, ``track_id == "AV"``) or the scenario's focal track (``"focal"``).
     ``lane_spacing_m`` and ``split_*``: the ``lanes`` source (poses sampled along the HD map's lanes,
     split by area); ``nuscenes_version``: the nuScenes tables' version folder.
     """
@@ -176,8 +180,11 @@ class FramesConfig:
     split_seed: int = 0
     nuscenes_version: str = "v1.0-mini"
     city: str | None = None
+    ego_track: str = "av"
 
     def __post_init__(self) -> None:
+        if self.ego_track not in EGO_TRACKS:
+            raise ConfigError(f"[frames] ego_track = {self.ego_track!r} is not one of {', '.join(EGO_TRACKS)}")
         if self.source not in FRAME_SOURCES:
             raise ConfigError(
                 f"[frames] source = {self.source!r} is not one of {', '.join(FRAME_SOURCES)}"
@@ -395,6 +402,9 @@ class RunConfig:
             if isinstance(payload.get(section), dict):
                 for key in keys:
                     payload[section].pop(key, None)
+        # ego_track picks the frames of av2-scenario runs only; other sources hash as before it existed.
+        if payload["frames"].get("source") != "av2-scenario":
+            payload["frames"].pop("ego_track", None)
         # Which files a run writes (Parquet, MCAP) is not what the priors are: a run may add a format.
         payload["output"].pop("format", None)
         sat = payload.get("satellite")

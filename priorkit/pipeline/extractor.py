@@ -61,7 +61,7 @@ class LogExtractor:
                 "log": frames.source_path.name,
                 "frame_source": frames.frame_source,
                 "rate_hz": config.frames.effective_rate_hz,
-                "attribution": [AV2_ATTRIBUTION] if config.frames.source in ("av2", "lanes") else [],
+                "attribution": [AV2_ATTRIBUTION] if config.frames.source in ("av2", "av2-scenario", "lanes") else [],
             }
         }
         for prior_cls in self.registry:

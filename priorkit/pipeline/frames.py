@@ -16,6 +16,7 @@ from priorkit.config import RunConfig
 from priorkit.errors import ConfigError, InputError, PriorkitError
 from priorkit.shards.manifest import shard_index_of
 from priorkit.sources.av2 import read_av2_log
+from priorkit.sources.av2_scenario import read_av2_scenario
 from priorkit.sources.lanes import lane_frames_jointly, lane_maps_for_log
 from priorkit.sources.logs import LogFrames, read_gps_log
 from priorkit.sources.nuscenes import read_nuscenes_scenes
@@ -47,6 +48,8 @@ def read_log_frames(config: RunConfig, path: Path) -> list[LogFrames]:
     rate = frames.effective_rate_hz
     if frames.source == "av2":
         return [read_av2_log(path, rate_hz=rate, city=frames.city)]
+    if frames.source == "av2-scenario":
+        return [read_av2_scenario(path, ego_track=frames.ego_track, rate_hz=rate, city=frames.city)]
     if frames.source == "gps":
         return [read_gps_log(path, rate_hz=rate)]
     if frames.source == "nuscenes":
