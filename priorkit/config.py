@@ -390,8 +390,16 @@ class RunConfig:
         Covers the window, frames, priors and output sections, with paths made relative to the config
         file, so that a clean clone elsewhere hashes the same. The output formats, the cache location, the
         config's own path and fetch-only settings (rate limit, retries, timeouts, Overpass tiling) are excluded; no secret
-        is ever part of the config.
+        is ever part of the config. Computed once per config object (every shard's metadata names it).
         """
+        memo = self.__dict__.get("_config_hash")
+        if memo is not None:
+            return memo
+        digest = self._config_hash()
+        object.__setattr__(self, "_config_hash", digest)  # a frozen dataclass: a memo outside its fields
+        return digest
+
+    def _config_hash(self) -> str:
         base = self.path.parent if self.path is not None else Path.cwd()
         payload = {
             name: _canonical(getattr(self, name), base)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,17 +86,40 @@ NUSCENES_ORIGINS: dict[str, tuple[float, float]] = {
 }
 
 
-@functools.lru_cache(maxsize=64)
+#: The PROJ strings :func:`transverse_mercator_crs` writes: a transverse Mercator on the WGS84 ellipsoid,
+#: metres, no datum shift. Their operation from WGS84 degrees is exactly the pipeline ``unitconvert
+#: deg->rad, tmerc`` (what ``Transformer.from_crs`` resolves them to, in 10-30 ms of operation search a
+#: CRS; ``from_pipeline`` builds it in 0.1 ms). Every GPS log has its own such CRS, so this is a per-log cost.
+_TMERC_RE = re.compile(
+    r"^\+proj=tmerc \+lat_0=(?P<lat>[-+0-9.e]+) \+lon_0=(?P<lon>[-+0-9.e]+) \+k=1 \+x_0=0 \+y_0=0 "
+    r"\+ellps=WGS84 \+units=m \+no_defs \+type=crs$"
+)
+
+
+def _tmerc_step(crs: str) -> str | None:
+    m = _TMERC_RE.match(crs)
+    return None if m is None else f"+proj=tmerc +lat_0={m['lat']} +lon_0={m['lon']} +k=1 +x_0=0 +y_0=0 +ellps=WGS84"
+
+
+@functools.lru_cache(maxsize=256)
 def _to_projected(crs: str) -> pyproj.Transformer:
+    step = _tmerc_step(crs)
+    if step is not None:
+        return pyproj.Transformer.from_pipeline(f"+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad +step {step}")
     return pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True)
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=256)
 def _to_lonlat(crs: str) -> pyproj.Transformer:
+    step = _tmerc_step(crs)
+    if step is not None:
+        return pyproj.Transformer.from_pipeline(
+            f"+proj=pipeline +step +inv {step} +step +proj=unitconvert +xy_in=rad +xy_out=deg"
+        )
     return pyproj.Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=256)
 def _proj(crs: str) -> pyproj.Proj:
     return pyproj.Proj(crs)
 
