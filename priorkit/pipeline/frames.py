@@ -13,7 +13,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from priorkit.config import RunConfig
-from priorkit.errors import ConfigError, InputError, PriorkitError
+from priorkit.errors import ConfigError, InputError, LogError, PriorkitError
 from priorkit.shards.manifest import shard_index_of
 from priorkit.sources.av2 import read_av2_log
 from priorkit.sources.av2_scenario import read_av2_scenario
@@ -84,12 +84,36 @@ def lane_sets(config: RunConfig) -> dict[str, Any]:
         good = [(p, m) for p, ms in maps_of.items() if not isinstance(ms, PriorkitError) for m in ms]
         sets = lane_frames_jointly([m for _, m in good], config.frames, config.window)
         result: dict[str, Any] = {p: v for p, v in maps_of.items() if isinstance(v, PriorkitError)}
-        for (p, _), item in zip(good, sets):
+        empty: dict[str, PriorkitError] = {}
+        for (p, hd), item in zip(good, sets):
             log.info("lane frames of %s: %s", item[0].log_id, item[1])
+            if len(item[0]) == 0:
+                empty.setdefault(p, LogError(_no_lane_frames(hd, item[1], config)))
+                log.warning("%s", empty[p])
+                continue
             result.setdefault(p, []).append(item)
+        for p, exc in empty.items():
+            result.setdefault(p, exc)  # only when none of the entry's maps gave a frame
         _LANE_SETS.clear()
         _LANE_SETS[key] = result
     return _LANE_SETS[key]
+
+
+def _no_lane_frames(hd: Any, report: dict[str, Any], config: RunConfig) -> str:
+    """Why a map gave no lane frames: its poses all at a crop cut, or all in the split's buffer."""
+    where = f"{hd.source_path}: no lane frames"
+    at_cut, total = int(report.get("at_crop_cut", 0)), int(report.get("total", 0))
+    w = config.window
+    if total == 0 and at_cut > 0:
+        return (f"{where}: every one of the {at_cut:,} poses sampled along its lanes lies where the "
+                f"{w.length_m:g} m x {w.width_m:g} m window would hold a point where the map's crop cuts a lane "
+                "(the road would seem to end there); the map is too small for the window: use a larger map or a "
+                "smaller [window]")
+    if total == 0:
+        return f"{where}: the map has no lane centrelines to sample"
+    return (f"{where}: all {total:,} poses clear of the map's crop cuts fall in the buffer between the train and val "
+            f"areas ({int(report.get('dropped', 0)):,} dropped; {at_cut:,} more at a crop cut); use a larger "
+            "[frames] split_tile_m or a larger map")
 
 
 def iter_log_frames(config: RunConfig) -> Iterator[LogFrames | PriorkitError]:

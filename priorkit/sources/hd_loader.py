@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     from priorkit.config import HdConfig
     from priorkit.sources.logs import LogFrames
 
-__all__ = ["load_hd_map"]
+__all__ = ["load_hd_map", "load_av2_map_file"]
 
 
 @functools.lru_cache(maxsize=8)
@@ -34,6 +34,11 @@ def _av2_map_cached(path_str: str, mtime_ns: int, crs: LogCRS) -> HdMap:
     from priorkit.sources.av2_map import read_av2_map
 
     return read_av2_map(Path(path_str), crs)
+
+
+def load_av2_map_file(path: Path, crs: LogCRS) -> HdMap:
+    """An Argoverse 2 map archive in ``crs`` (parsed once per file and CRS, like :func:`load_hd_map`)."""
+    return _av2_map_cached(str(path.resolve()), path.stat().st_mtime_ns, crs)
 
 
 def load_hd_map(frames: "LogFrames", hd_cfg: "HdConfig | None" = None) -> HdMap | None:

@@ -15,9 +15,10 @@ are dropped; :func:`sample_lane_frames` also returns how many each split keeps.
 
 from __future__ import annotations
 
-import numpy as np
-
+import re
 from pathlib import Path
+
+import numpy as np
 from typing import Any
 
 from priorkit.config import EgoWindow, FramesConfig, HdConfig
@@ -216,6 +217,8 @@ def lane_maps_for_log(path: str | Path, frames_cfg: FramesConfig, hd_cfg: HdConf
             hd = load_hd_map(scene, hd_cfg if hd_cfg is not None and hd_cfg.dataroot is not None else None)
             if hd is not None:
                 maps.append(hd.for_log(f"{scene.crs.name.split(':', 1)[1]}"))
+    elif (map_file := av2_map_only(path)) is not None:
+        maps.append(read_av2_map_only(map_file, frames_cfg.city))
     else:
         from priorkit.sources.av2 import read_av2_log
 
@@ -225,10 +228,65 @@ def lane_maps_for_log(path: str | Path, frames_cfg: FramesConfig, hd_cfg: HdConf
             maps.append(hd)
     if not maps:
         raise LogError(
-            f"{path}: [frames] source = \"lanes\" needs an HD map: an Argoverse 2 log with map/log_map_archive_*.json "
-            f"or a nuScenes dataroot with {frames_cfg.nuscenes_version}/ and maps/expansion/"
+            f"{path}: [frames] source = \"lanes\" needs an HD map: an Argoverse 2 log with map/log_map_archive_*.json, "
+            f"an Argoverse 2 map folder or log_map_archive_*.json, or a nuScenes dataroot with "
+            f"{frames_cfg.nuscenes_version}/ and maps/expansion/"
         )
     return maps
+
+
+_AV2_MAP_CITY_RE = re.compile(r"____([A-Za-z]{3})_city_\d+\.json$")
+
+
+def av2_map_only(path: Path) -> Path | None:
+    """The map archive of an Argoverse 2 map with no poses, or None when ``path`` is not one.
+
+    ``path`` is a ``log_map_archive_*.json`` (or any ``*.json`` named ``..._<CITY>_city_<id>.json``), or a
+    folder without ``city_SE3_egovehicle.feather`` that holds exactly one such file directly or under
+    ``map/``.
+
+    Raises:
+        LogError: the folder holds several map archives (the message lists two: name the files instead).
+    """
+    from priorkit.sources.av2 import POSE_FILE
+
+    if path.is_file():
+        if path.suffix == ".json" and (path.name.startswith("log_map_archive_") or _AV2_MAP_CITY_RE.search(path.name)):
+            return path
+        return None
+    if not path.is_dir() or (path / POSE_FILE).is_file():
+        return None
+    found = sorted(path.glob("log_map_archive_*.json")) or sorted((path / "map").glob("log_map_archive_*.json"))
+    if len(found) > 1:
+        raise LogError(f"{path} holds {len(found)} map archives ({found[0].name}, {found[1].name}, ...); "
+                       "list the files themselves in [frames] logs")
+    return found[0] if found else None
+
+
+def read_av2_map_only(map_file: Path, city: str | None = None) -> HdMap:
+    """An Argoverse 2 map archive read on its own, in its city's frame (from its name or ``city``).
+
+    The map's log id is the part of ``log_map_archive_<id>____<CITY>_city_<n>.json`` between the prefix and
+    ``____`` (else the file's stem), so its lane frames are ``<id>-lanes``.
+
+    Raises:
+        LogError: the city is neither in the file's name nor given.
+        MapError: the archive is malformed.
+    """
+    from priorkit.geometry.projection import AV2_CITY_ORIGINS, av2_city_code, av2_city_crs
+    from priorkit.sources.hd_loader import load_av2_map_file
+
+    m = _AV2_MAP_CITY_RE.search(map_file.name)
+    code = av2_city_code(city) if city else (m.group(1).upper() if m and m.group(1).upper() in AV2_CITY_ORIGINS else None)
+    if code is None:
+        raise LogError(
+            f"cannot tell the city of Argoverse 2 map {map_file}: its name does not end in ____<CITY>_city_<n>.json; "
+            f"set [frames] city to one of {', '.join(sorted(AV2_CITY_ORIGINS))}"
+        )
+    stem = map_file.name[: -len(".json")]
+    log_id = stem[len("log_map_archive_"):] if stem.startswith("log_map_archive_") else stem
+    log_id = log_id.split("____", 1)[0] or stem.strip("_")
+    return load_av2_map_file(map_file, av2_city_crs(code)).for_log(log_id)
 
 
 def lane_frames_jointly(
