@@ -268,20 +268,15 @@ def extract(
     if format:
         cfg = cfg.replace(output=OutputConfig(format=tuple(format), frames_per_shard=cfg.output.frames_per_shard))
     n_workers = default_workers() if workers == 0 else workers
+    from priorkit.pipeline.progress import RunProgress, city_summary_lines
+
     start = time.perf_counter()
-    with _progress(quiet or as_json, "extract") as bar:
-        task = bar.add_task("frames", total=None, rate="")
-
-        def on_progress(done: int, total: int) -> None:
-            elapsed = max(time.perf_counter() - start, 1e-9)
-            bar.update(task, advance=done, total=total)
-            completed = bar.tasks[0].completed
-            bar.update(task, rate=f"{completed / elapsed:,.0f} frames/s")
-
+    with RunProgress(err, enabled=not (quiet or as_json)) as run_progress:  # one bar: logs, frames, frames/s, ETA
         report = run_extract(
             cfg, out_dir, overwrite=overwrite, workers=n_workers, executor=executor, ray_address=ray_address,
-            progress=on_progress, allow_missing=allow_missing,
+            progress=run_progress, allow_missing=allow_missing,
         )
+    cities = run_progress.city_summary()
     elapsed = time.perf_counter() - start
     written = sorted({(e.log_id, e.shard_index) for e in report.written})
     converted = sorted({(e.log_id, e.shard_index) for e in report.converted})
@@ -304,6 +299,7 @@ def extract(
             "incomplete_frames": report.incomplete_frames,
             "missing_fetch": report.missing_fetch,
             "failures": report.failures,
+            "cities": cities,
         })
     elif not quiet and (report.written or report.skipped or report.converted or not report.failures):
         extra = "".join(
@@ -324,6 +320,10 @@ def extract(
             total = sum(counts.values())
             absent = ", ".join(f"{n} {reason}" for reason, n in sorted(counts.items(), key=lambda kv: -kv[1]) if reason != "present")
             out.print(f"  {prior}: present in {counts.get('present', 0)} of {total} frames" + (f" (absent: {absent})" if absent else ""))
+        if cities:
+            out.print("per city (shards written now; frames with each prior present):")
+            for line in city_summary_lines(cities):
+                out.print(Text(line))
     if report.incomplete_frames and not quiet:
         err.print("warning: incomplete until fetched: " + ", ".join(f"{n} frames {k}" for k, n in report.incomplete_frames.items())
                   + "; run `priorkit fetch`, then extract again")
@@ -415,6 +415,10 @@ def _plan_rows(e: dict[str, Any]) -> list[tuple[str, str]]:
     return rows
 
 
+#: ``plan`` lists every log in full up to this many logs, then summarises per city (``--per-log`` / ``--summary``).
+PLAN_PER_LOG_MAX = 10
+
+
 def _print_key_values(title: str, rows: list[tuple[str, str]]) -> None:
     """A title, then one ``key  value`` line per row, keys aligned (no trailing blanks, never wrapped)."""
     out.print(Text(title, style="bold"))
@@ -425,14 +429,28 @@ def _print_key_values(title: str, rows: list[tuple[str, str]]) -> None:
 
 @app.command(cls=_Command)
 @_handles_errors
-def plan(config: Path = CONFIG, as_json: bool = _json_option("one object per log (JSON lines)"),
+def plan(config: Path = CONFIG, as_json: bool = _json_option("one object per log (JSON lines); with --summary one object"),
+         summary: Optional[bool] = typer.Option(
+             None, "--summary/--per-log",
+             help=f"Per city (logs, frames, coverage, what is missing) or every log in full (default: per log up to "
+                  f"{PLAN_PER_LOG_MAX} logs, then the summary; --json: per log)."),
          verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
     """Show what extract would do: frames, CRS, area, coverage, tiles needed and cached, requests fetch would send."""
     from priorkit.pipeline import plan as run_plan
+    from priorkit.pipeline.progress import plan_summary, plan_summary_lines
 
     _logging(verbose, quiet)
     entries = run_plan(_load(config))
-    for e in entries:
+    n_logs = sum(1 for e in entries if "log_id" in e)
+    by_city = summary if summary is not None else (False if as_json else n_logs > PLAN_PER_LOG_MAX)
+    if by_city:
+        digest = plan_summary(entries)
+        if as_json:
+            _echo_json(digest)
+        else:
+            for line in plan_summary_lines(digest):
+                out.print(Text(line))
+    for e in entries if not by_city else ():
         if as_json:
             _echo_json(e)
         elif "log_id" in e:

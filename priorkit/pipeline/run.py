@@ -29,6 +29,7 @@ from priorkit.pipeline.outdir import (
     twin_source,
     write_twin,
 )
+from priorkit.pipeline.progress import RunProgress
 from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, result_from_row, set_local_writer
 from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_stem
 from priorkit.sources.logs import LogFrames
@@ -90,7 +91,7 @@ def extract(
     workers: int = 1,
     executor: str = "local",
     ray_address: str | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int], None] | RunProgress | None = None,
     allow_missing: bool = False,
 ) -> ExtractReport:
     """Write every configured log's shards and the manifest into ``out_dir``.
@@ -106,7 +107,8 @@ def extract(
             ``"ray"`` (every shard of every log as one Ray Data job; needs the ``ray`` extra, and ``out_dir``
             on storage every node can write).
         ray_address: the Ray cluster to join (None: a local one, or the one ``RAY_ADDRESS`` names).
-        progress: called as ``progress(frames_done_now, frames_total_known)`` after each shard.
+        progress: called as ``progress(frames_done_now, frames_total_known)`` after each shard; a
+            :class:`~priorkit.pipeline.progress.RunProgress` is told the pending shards and each result.
         allow_missing: go on when the cache lacks tiles or Overpass data that the frames need (those
             frames' priors are absent, "tile not cached"; their shards are marked incomplete and a rerun
             after ``priorkit fetch`` extracts them again). Without it such a run is refused up front.
@@ -209,6 +211,8 @@ def _extract_locked(
         log.warning("adopted %d finished shard file(s) that an interrupted run left out of the manifest", len(report.adopted))
         manifest.save(out_dir)
     _check_fetched(config, [frames_by_log[k] for k in frames_by_log], allow_missing, report)
+    if isinstance(progress, RunProgress):
+        progress.planned(tasks, frames_by_log)
     if executor == "ray" and tasks:
         from priorkit.executors import run_on_ray
 
@@ -324,5 +328,7 @@ class _RunState:
             self.report.frames_written += result.frames
         self.manifest.failures = self.report.failures
         self.manifest.save(self.out_dir)
-        if self.progress is not None:
+        if isinstance(self.progress, RunProgress):
+            self.progress.shard_done(result)
+        elif self.progress is not None:
             self.progress(result.frames, self.total)
