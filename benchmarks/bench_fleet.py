@@ -120,10 +120,11 @@ def write_config(path: Path, logs: Path, cache: Path, tiles: str | None, rate_hz
 # ----------------------------------------------------------------------------------------- runs
 
 
-def run_cli(args: list[str]) -> tuple[float, float, dict]:
+def run_cli(args: list[str], exe: Path = PRIORKIT) -> tuple[float, float, dict]:
     """(wall s, peak RSS MiB of the largest process, --json report) of one CLI run in a fresh process."""
     t0 = time.perf_counter()
-    proc = subprocess.run(["/usr/bin/time", "-f", "MAXRSS_KB=%M", str(PRIORKIT), *args], capture_output=True, text=True)
+    proc = subprocess.run(["/usr/bin/time", "-f", "MAXRSS_KB=%M", str(exe), *args], capture_output=True, text=True,
+                          cwd=tempfile.gettempdir())  # never import the checkout from the current folder
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"priorkit {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
@@ -133,8 +134,8 @@ def run_cli(args: list[str]) -> tuple[float, float, dict]:
     return wall, int(m[-1]) / 1024.0 if m else float("nan"), report
 
 
-def extract(config: Path, out: Path, jobs: int) -> tuple[float, float, int]:
-    wall, rss, report = run_cli(["extract", str(config), "--out", str(out), "--overwrite", "-j", str(jobs), "--json"])
+def extract(config: Path, out: Path, jobs: int, exe: Path = PRIORKIT) -> tuple[float, float, int]:
+    wall, rss, report = run_cli(["extract", str(config), "--out", str(out), "--overwrite", "-j", str(jobs), "--json"], exe)
     if not report.get("ok", False):
         raise SystemExit(f"extract {config} reported failures: {report.get('failures', [])[:3]}")
     return wall, rss, int(report["frames_written"])
@@ -214,6 +215,36 @@ def breakdown(config_path: Path, out: Path, n_logs: int, top: int) -> str:
     return "\n".join(lines)
 
 
+def fit(rows: list[tuple[int, float, float]]) -> tuple[float, float, float]:
+    """Least squares ``wall = c + K * a + (K * F) * b`` over (K, F, wall) rows: (c, a, b) in seconds."""
+    A = np.array([[1.0, k, k * f] for k, f, _ in rows])
+    y = np.array([w for _, _, w in rows])
+    (c, a, b), *_ = np.linalg.lstsq(A, y, rcond=None)
+    return float(c), float(a), float(b)
+
+
+def compare(baseline: Path, fleet: Path, work: Path, cache: Path, tiles: str | None, k: int, repeat: int) -> dict:
+    """This priorkit against another installed one, interleaved: -j 1 runs at K/4 and K logs, 10 and 2.5 Hz."""
+    runs: dict[str, list[tuple[int, float, float]]] = {"this": [], "baseline": []}
+    for rep in range(repeat):
+        for kk in (max(k // 4, 1), k):
+            for rate in (None, 2.5):
+                cfg = write_config(work / f"cmp-K{kk}-{rate}.toml", subset(fleet, work, kk), cache, tiles, rate_hz=rate)
+                for name, exe in (("this", PRIORKIT), ("baseline", baseline)) if rep % 2 == 0 else (("baseline", baseline), ("this", PRIORKIT)):
+                    wall, _, n = extract(cfg, work / f"cmp-out-{name}", 1, exe)
+                    runs[name].append((kk, n / kk, wall))
+                    print(f"  {name:8s} K={kk:4d} {n / kk:5.0f} frames/log: {wall:7.2f} s", flush=True)
+    out = {}
+    for name, rows in runs.items():
+        c, a, b = fit(rows)
+        full = [w for kk, f, w in rows if kk == k and f > 100]
+        out[name] = {"per_log_ms": round(a * 1e3, 2), "per_frame_ms": round(b * 1e3, 4), "run_fixed_s": round(c, 3),
+                     "K_full_rate_wall_s": round(float(np.median(full)), 2)}
+    out["per_log_ratio_this_over_baseline"] = round(out["this"]["per_log_ms"] / out["baseline"]["per_log_ms"], 3)
+    out["wall_ratio_baseline_over_this"] = round(out["baseline"]["K_full_rate_wall_s"] / out["this"]["K_full_rate_wall_s"], 3)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", type=int, default=500, help="K, the fleet's logs (default 500)")
@@ -224,6 +255,11 @@ def main() -> None:
     ap.add_argument("--profile", type=int, default=20, help="logs in the per-log breakdown (0: none)")
     ap.add_argument("--top", type=int, default=25, help="cProfile rows to print")
     ap.add_argument("--keep", type=Path, default=None, help="work folder to keep (default: a temporary one)")
+    ap.add_argument("--baseline", type=Path, default=None, help="another installed priorkit executable to compare "
+                    "against, interleaved (per-log overhead and wall time at --compare-logs)")
+    ap.add_argument("--compare-logs", type=int, default=100, help="K of the comparison runs (and K/4)")
+    ap.add_argument("--compare-only", action="store_true", help="only the comparison with --baseline")
+    ap.add_argument("--repeat", type=int, default=2, help="repetitions of the comparison (alternating order)")
     args = ap.parse_args()
     K, F = args.logs, args.frames
     rss_ks = args.rss_ks if args.rss_ks is not None else sorted({min(50, K), min(200, K), K})
@@ -249,6 +285,13 @@ def main() -> None:
         if tiles:
             wall, rss, rep = run_cli(["fetch", str(cfg_k), "--json"])
             print(f"fetch: {wall:.1f} s, peak RSS {rss:.0f} MiB", flush=True)
+        if args.baseline is not None:
+            print(f"this priorkit ({PRIORKIT}) against {args.baseline}, interleaved, -j 1:", flush=True)
+            results["compare"] = compare(args.baseline, fleet, work, cache, tiles, min(args.compare_logs, K), args.repeat)
+            print("compare " + json.dumps(results["compare"]), flush=True)
+            if args.compare_only:
+                print("RESULTS " + json.dumps(results))
+                return
         rows = []
         # -j 1 and -j 2 at K, interleaved with the smaller K (peak RSS) and the 2.5 Hz runs (per-log overhead).
         for k in rss_ks:
@@ -270,9 +313,7 @@ def main() -> None:
             wall, rss, n = extract(cfg, work / f"out{k}r", 1)
             rows.append((k, n / k, wall))
             print(f"extract -j 1  K={k:4d} at 2.5 Hz: {n:7d} frames in {wall:7.2f} s", flush=True)
-        A = np.array([[1.0, k, k * f] for k, f, _ in rows])
-        y = np.array([w for _, _, w in rows])
-        (c, a, b), *_ = np.linalg.lstsq(A, y, rcond=None)
+        c, a, b = fit(rows)
         results["fit"] = {"run_fixed_s": round(c, 3), "per_log_ms": round(a * 1e3, 2), "per_frame_ms": round(b * 1e3, 4)}
         print(f"fit T = c + K (a + b F) over {len(rows)} runs: c = {c:.2f} s, per-log overhead a = {a * 1e3:.1f} ms, "
               f"per-frame b = {b * 1e3:.3f} ms ({1 / b:,.0f} frames/s/core net of per-log costs)", flush=True)
