@@ -88,8 +88,7 @@ def lane_sets(config: RunConfig) -> dict[str, Any]:
         for (p, hd), item in zip(good, sets):
             log.info("lane frames of %s: %s", item[0].log_id, item[1])
             if len(item[0]) == 0:
-                empty.setdefault(p, LogError(_no_lane_frames(hd, item[1], config)))
-                log.warning("%s", empty[p])
+                empty.setdefault(p, LogError(_no_lane_frames(hd, item[1], config)))  # reported by the caller
                 continue
             result.setdefault(p, []).append(item)
         for p, exc in empty.items():
