@@ -57,14 +57,51 @@ def run_extract(config: Path, out: Path) -> tuple[float, int]:
     return wall, int(json.loads(proc.stdout)["frames_written"])
 
 
+def breakdown(root: Path, n: int = 31) -> None:
+    """In process, per scenario: read it, parse its map, build the log's sources, extract + write (medians)."""
+    from priorkit.config import config_from_dict
+    from priorkit.pipeline import LogExtractor, shard_tasks
+    from priorkit.pipeline.writer import write_shard
+    from priorkit.sources.av2_scenario import read_av2_scenario
+    from priorkit.sources.hd_loader import load_hd_map
+
+    states = demo_states()
+    dirs = [write_scenario(root / "bd" / "train", f"s{i:03d}", first=i % 31, states=states, link_map=True) for i in range(n)]
+    for label, sections in (("SD + HD", {"sd": {"osm": str(OSM)}, "hd": {}}), ("HD only", {"hd": {}})):
+        cfg = config_from_dict({"frames": {"source": "av2-scenario", "logs": [str(d) for d in dirs]}, **sections})
+        out = root / "bd" / label.replace(" ", "").replace("+", "")
+        out.mkdir(parents=True)
+        rows = []
+        for i, d in enumerate(dirs):
+            t0 = time.perf_counter()
+            frames = read_av2_scenario(d)
+            t1 = time.perf_counter()
+            load_hd_map(frames, cfg.hd)
+            t2 = time.perf_counter()
+            ex = LogExtractor.for_log(cfg, frames)
+            t3 = time.perf_counter()
+            for si, pos in shard_tasks(frames, 1000):
+                assert write_shard(ex, out, si, pos).error is None
+            t4 = time.perf_counter()
+            if i:  # the first pays the imports and the OSM parse
+                rows.append([t1 - t0, t2 - t1, t3 - t2, t4 - t3])
+        r = np.median(np.array(rows), axis=0) * 1e3
+        print(f"in process, {label}: read scenario {r[0]:.1f} ms, parse its map {r[1]:.1f} ms, build sources "
+              f"{r[2]:.1f} ms, its 110 frames + shard {r[3]:.1f} ms (medians of {len(rows)})", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", type=int, nargs=2, default=[50, 200], metavar=("N1", "N2"))
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--breakdown-only", action="store_true", help="only the in-process per-scenario breakdown")
     args = ap.parse_args()
     n1, n2 = args.scenarios
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        breakdown(tmp)
+        if args.breakdown_only:
+            return
         write_s = make_scenarios(tmp / "big", n2)
         (tmp / "small" / "train").mkdir(parents=True)
         for p in sorted((tmp / "big" / "train").iterdir())[:n1]:
