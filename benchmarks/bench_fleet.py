@@ -120,15 +120,24 @@ def write_config(path: Path, logs: Path, cache: Path, tiles: str | None, rate_hz
 # ----------------------------------------------------------------------------------------- runs
 
 
+LAST_CPU_S: list[float] = [float("nan")]  # user + sys seconds of the last run_cli, all its processes
+
+
 def run_cli(args: list[str], exe: Path = PRIORKIT) -> tuple[float, float, dict]:
-    """(wall s, peak RSS MiB of the largest process, --json report) of one CLI run in a fresh process."""
+    """(wall s, peak RSS MiB of the largest process, --json report) of one CLI run in a fresh process.
+
+    Its CPU time (user + sys over the run's processes, waited-for workers included) is left in
+    ``LAST_CPU_S[0]``: on a shared machine, frames per CPU second is steadier than frames per wall second.
+    """
     t0 = time.perf_counter()
-    proc = subprocess.run(["/usr/bin/time", "-f", "MAXRSS_KB=%M", str(exe), *args], capture_output=True, text=True,
+    proc = subprocess.run(["/usr/bin/time", "-f", "MAXRSS_KB=%M CPU_S=%U+%S", str(exe), *args], capture_output=True, text=True,
                           cwd=tempfile.gettempdir())  # never import the checkout from the current folder
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"priorkit {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     m = re.findall(r"MAXRSS_KB=(\d+)", proc.stderr)
+    cpu = re.findall(r"CPU_S=([0-9.]+)\+([0-9.]+)", proc.stderr)
+    LAST_CPU_S[0] = float(cpu[-1][0]) + float(cpu[-1][1]) if cpu else float("nan")
     lines = [ln for ln in proc.stdout.splitlines() if ln.strip().startswith("{")]
     report = json.loads(lines[-1]) if lines else {}
     return wall, int(m[-1]) / 1024.0 if m else float("nan"), report
@@ -299,15 +308,18 @@ def main() -> None:
             wall, rss, n = extract(cfg, work / f"out{k}", 1)
             rows.append((k, n / k, wall))
             print(f"extract -j 1  K={k:4d}: {n:7d} frames in {wall:7.2f} s = {n / wall:7.0f} frames/s/core, "
-                  f"peak RSS {rss:6.0f} MiB", flush=True)
+                  f"{n / LAST_CPU_S[0]:7.0f} frames per CPU s, peak RSS {rss:6.0f} MiB", flush=True)
+            cpu1 = LAST_CPU_S[0]
             results.setdefault("rss_mib_by_K", {})[k] = round(rss, 1)
             if k == K:
-                results["j1"] = {"wall_s": round(wall, 2), "frames": n, "frames_per_s_core": round(n / wall, 1)}
+                results["j1"] = {"wall_s": round(wall, 2), "frames": n, "frames_per_s_core": round(n / wall, 1),
+                                 "cpu_s": round(cpu1, 2)}
                 wall2, rss2, n2 = extract(cfg, work / f"out{k}j2", 2)
                 results["j2"] = {"wall_s": round(wall2, 2), "frames_per_s": round(n2 / wall2, 1), "speedup": round(wall / wall2, 3),
-                                 "peak_rss_mib": round(rss2, 1)}
+                                 "peak_rss_mib": round(rss2, 1), "cpu_s": round(LAST_CPU_S[0], 2)}
                 print(f"extract -j 2  K={k:4d}: {n2:7d} frames in {wall2:7.2f} s = {n2 / wall2:7.0f} frames/s, "
-                      f"{wall / wall2:.2f}x -j 1, peak RSS {rss2:.0f} MiB", flush=True)
+                      f"{wall / wall2:.2f}x -j 1, CPU {LAST_CPU_S[0]:.1f} s against {cpu1:.1f} s at -j 1, "
+                      f"peak RSS {rss2:.0f} MiB", flush=True)
         for k in sorted({rss_ks[0], K}):
             cfg = write_config(work / f"K{k}-2.5Hz.toml", subset(fleet, work, k), cache, tiles, rate_hz=2.5)
             wall, rss, n = extract(cfg, work / f"out{k}r", 1)
