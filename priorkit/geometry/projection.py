@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,6 +25,8 @@ from priorkit.errors import ConfigError
 __all__ = [
     "LogCRS",
     "AV2_CITY_ORIGINS",
+    "AV2_CITY_NAMES",
+    "av2_city_code",
     "NUSCENES_ORIGINS",
     "av2_city_crs",
     "transverse_mercator_crs",
@@ -31,15 +34,48 @@ __all__ = [
     "utm_epsg",
 ]
 
-#: Argoverse 2 city origins (lat, lon) and UTM zones, from av2-api ``src/av2/geometry/utm.py``.
+#: Argoverse 2 city origins (lat, lon) and UTM zones, from av2-api ``src/av2/geometry/utm.py`` (av2 0.3.6:
+#: ``CITY_ORIGIN_LATLONG_DICT`` and ``UTM_ZONE_MAP``; pinned against the installed package by
+#: tests/geometry/test_av2_cities.py). Earlier priorkit WDC's longitude read -77.0355764, 6.2 m west of
+#: the package's origin.
 AV2_CITY_ORIGINS: dict[str, tuple[float, float, int]] = {
     "ATX": (30.27464237939507, -97.7404457407424, 14),
     "DTW": (42.29993066912924, -83.17555750783717, 17),
     "MIA": (25.77452579915163, -80.19656914449405, 17),
     "PAO": (37.416065, -122.13571963362166, 10),
     "PIT": (40.44177902989321, -80.01294377242584, 17),
-    "WDC": (38.889377, -77.0355764, 18),
+    "WDC": (38.889377, -77.0355047439081, 18),
 }
+
+#: The city names that Argoverse 2 motion-forecasting scenarios carry (their ``city`` column) and the map
+#: archives' city codes.
+AV2_CITY_NAMES: dict[str, str] = {
+    "austin": "ATX",
+    "dearborn": "DTW",
+    "miami": "MIA",
+    "palo-alto": "PAO",
+    "pittsburgh": "PIT",
+    "washington-dc": "WDC",
+}
+
+
+def av2_city_code(city: str) -> str:
+    """An Argoverse 2 city code (``"PIT"``) from a code in any case or a scenario's city name (``"palo-alto"``).
+
+    Raises:
+        ConfigError: the name is none of the six cities (the message lists them).
+    """
+    key = str(city).strip()
+    if key.upper() in AV2_CITY_ORIGINS:
+        return key.upper()
+    code = AV2_CITY_NAMES.get(key.lower().replace("_", "-").replace(" ", "-"))
+    if code is None:
+        raise ConfigError(
+            f"unknown Argoverse 2 city {city!r}; known cities: "
+            + ", ".join(f"{c} ({n})" for n, c in sorted(AV2_CITY_NAMES.items(), key=lambda kv: kv[1]))
+        )
+    return code
+
 
 #: nuScenes map origins (lat, lon), from nuscenes-devkit ``export_poses.py`` REFERENCE_COORDINATES.
 NUSCENES_ORIGINS: dict[str, tuple[float, float]] = {
@@ -50,17 +86,40 @@ NUSCENES_ORIGINS: dict[str, tuple[float, float]] = {
 }
 
 
-@functools.lru_cache(maxsize=64)
+#: The PROJ strings :func:`transverse_mercator_crs` writes: a transverse Mercator on the WGS84 ellipsoid,
+#: metres, no datum shift. Their operation from WGS84 degrees is exactly the pipeline ``unitconvert
+#: deg->rad, tmerc`` (what ``Transformer.from_crs`` resolves them to, in 10-30 ms of operation search a
+#: CRS; ``from_pipeline`` builds it in 0.1 ms). Every GPS log has its own such CRS, so this is a per-log cost.
+_TMERC_RE = re.compile(
+    r"^\+proj=tmerc \+lat_0=(?P<lat>[-+0-9.e]+) \+lon_0=(?P<lon>[-+0-9.e]+) \+k=1 \+x_0=0 \+y_0=0 "
+    r"\+ellps=WGS84 \+units=m \+no_defs \+type=crs$"
+)
+
+
+def _tmerc_step(crs: str) -> str | None:
+    m = _TMERC_RE.match(crs)
+    return None if m is None else f"+proj=tmerc +lat_0={m['lat']} +lon_0={m['lon']} +k=1 +x_0=0 +y_0=0 +ellps=WGS84"
+
+
+@functools.lru_cache(maxsize=256)
 def _to_projected(crs: str) -> pyproj.Transformer:
+    step = _tmerc_step(crs)
+    if step is not None:
+        return pyproj.Transformer.from_pipeline(f"+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad +step {step}")
     return pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True)
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=256)
 def _to_lonlat(crs: str) -> pyproj.Transformer:
+    step = _tmerc_step(crs)
+    if step is not None:
+        return pyproj.Transformer.from_pipeline(
+            f"+proj=pipeline +step +inv {step} +step +proj=unitconvert +xy_in=rad +xy_out=deg"
+        )
     return pyproj.Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=256)
 def _proj(crs: str) -> pyproj.Proj:
     return pyproj.Proj(crs)
 
@@ -145,12 +204,15 @@ def utm_epsg(zone: int, north: bool = True) -> str:
 
 
 def av2_city_crs(city: str) -> LogCRS:
-    """The Argoverse 2 city frame: UTM of the city's zone minus the UTM of the city origin."""
-    key = city.upper()
-    if key not in AV2_CITY_ORIGINS:
-        raise ConfigError(
-            f"unknown Argoverse 2 city {city!r}; known cities: {', '.join(sorted(AV2_CITY_ORIGINS))}"
-        )
+    """The Argoverse 2 city frame: UTM of the city's zone minus the UTM of the city origin.
+
+    ``city``: a code (``"PIT"``, any case) or a scenario's city name (``"pittsburgh"``). Cached per city.
+    """
+    return _av2_city_crs(av2_city_code(city))
+
+
+@functools.lru_cache(maxsize=16)
+def _av2_city_crs(key: str) -> LogCRS:
     lat, lon, zone = AV2_CITY_ORIGINS[key]
     crs = utm_epsg(zone, north=lat >= 0)
     ox, oy = _to_projected(crs).transform(lon, lat)

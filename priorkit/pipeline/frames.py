@@ -13,9 +13,10 @@ from typing import Any, Iterator
 import numpy as np
 
 from priorkit.config import RunConfig
-from priorkit.errors import ConfigError, InputError, PriorkitError
+from priorkit.errors import ConfigError, InputError, LogError, PriorkitError
 from priorkit.shards.manifest import shard_index_of
 from priorkit.sources.av2 import read_av2_log
+from priorkit.sources.av2_scenario import read_av2_scenario
 from priorkit.sources.lanes import lane_frames_jointly, lane_maps_for_log
 from priorkit.sources.logs import LogFrames, read_gps_log
 from priorkit.sources.nuscenes import read_nuscenes_scenes
@@ -47,6 +48,8 @@ def read_log_frames(config: RunConfig, path: Path) -> list[LogFrames]:
     rate = frames.effective_rate_hz
     if frames.source == "av2":
         return [read_av2_log(path, rate_hz=rate, city=frames.city)]
+    if frames.source == "av2-scenario":
+        return [read_av2_scenario(path, ego_track=frames.ego_track, rate_hz=rate, city=frames.city)]
     if frames.source == "gps":
         return [read_gps_log(path, rate_hz=rate)]
     if frames.source == "nuscenes":
@@ -81,12 +84,35 @@ def lane_sets(config: RunConfig) -> dict[str, Any]:
         good = [(p, m) for p, ms in maps_of.items() if not isinstance(ms, PriorkitError) for m in ms]
         sets = lane_frames_jointly([m for _, m in good], config.frames, config.window)
         result: dict[str, Any] = {p: v for p, v in maps_of.items() if isinstance(v, PriorkitError)}
-        for (p, _), item in zip(good, sets):
+        empty: dict[str, PriorkitError] = {}
+        for (p, hd), item in zip(good, sets):
             log.info("lane frames of %s: %s", item[0].log_id, item[1])
+            if len(item[0]) == 0:
+                empty.setdefault(p, LogError(_no_lane_frames(hd, item[1], config)))  # reported by the caller
+                continue
             result.setdefault(p, []).append(item)
+        for p, exc in empty.items():
+            result.setdefault(p, exc)  # only when none of the entry's maps gave a frame
         _LANE_SETS.clear()
         _LANE_SETS[key] = result
     return _LANE_SETS[key]
+
+
+def _no_lane_frames(hd: Any, report: dict[str, Any], config: RunConfig) -> str:
+    """Why a map gave no lane frames: its poses all at a crop cut, or all in the split's buffer."""
+    where = f"{hd.source_path}: no lane frames"
+    at_cut, total = int(report.get("at_crop_cut", 0)), int(report.get("total", 0))
+    w = config.window
+    if total == 0 and at_cut > 0:
+        return (f"{where}: every one of the {at_cut:,} poses sampled along its lanes lies where the "
+                f"{w.length_m:g} m x {w.width_m:g} m window would hold a point where the map's crop cuts a lane "
+                "(the road would seem to end there); the map is too small for the window: use a larger map or a "
+                "smaller [window]")
+    if total == 0:
+        return f"{where}: the map has no lane centrelines to sample"
+    return (f"{where}: all {total:,} poses clear of the map's crop cuts fall in the buffer between the train and val "
+            f"areas ({int(report.get('dropped', 0)):,} dropped; {at_cut:,} more at a crop cut); use a larger "
+            "[frames] split_tile_m or a larger map")
 
 
 def iter_log_frames(config: RunConfig) -> Iterator[LogFrames | PriorkitError]:
