@@ -19,6 +19,7 @@ import pytest
 
 from priorkit import extract, load_config
 from priorkit.errors import LockedError
+from priorkit.shards.card import CARD_NAME
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import MANIFEST_NAME, load_manifest
 from priorkit.shards.validate import validate_dir
@@ -64,10 +65,12 @@ def test_demo_to_s3_rerun_validate_and_bytes(s3, cfg, local_out, caplog):
     report = extract(cfg, uri)
     assert report.ok and report.frames_written == 160 and len(report.written) == 4
     objects = all_objects("priors")
-    # Four shards and the manifest; the lock object is gone with the run; no temporary object. (Deleting the
+    # Four shards, the manifest and the dataset card; the lock object is gone with the run; no temporary object. (Deleting the
     # lock, the last object of its "folder" at that moment, makes pyarrow leave an empty folder marker.)
     names = sorted(k[len("runs/demo/"):] for k in objects if k.startswith("runs/demo/") and k != "runs/demo/")
-    assert names == sorted([MANIFEST_NAME, *(p.name for p in local_out.glob("*.parquet"))])
+    assert names == sorted([MANIFEST_NAME, CARD_NAME, *(p.name for p in local_out.glob("*.parquet"))])
+    # The card is the local one's but for the folder it names.
+    assert objects[f"runs/demo/{CARD_NAME}"].decode().replace(uri, "DIR") == (local_out / CARD_NAME).read_text().replace(str(local_out), "DIR")
     # Bytes identical to the local extract: a shard holds no output location.
     for p in local_out.glob("*.parquet"):
         assert objects[f"runs/demo/{p.name}"] == p.read_bytes(), p.name
