@@ -29,6 +29,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from priorkit.errors import ConfigError, LogError
+from priorkit.geometry.ego_state import PoseTrack
 from priorkit.geometry.projection import av2_city_code, av2_city_crs
 from priorkit.sources.logs import LogFrames, check_finite, select_frames, split_from_path
 
@@ -176,6 +177,8 @@ def read_av2_scenario(
         split=np.array([split] * int(pick.size), dtype=object),
         frame_source="log",
         map_path=map_path,
+        # The ego state (schema 1.1) from the track's every timestep, as for a sensor log's poses.
+        track=PoseTrack(ts, values[:, 0].copy(), values[:, 1].copy(), values[:, 2].copy()),
     )
 
 

@@ -157,3 +157,31 @@ def test_extract_scenarios_hd_and_sd_equal_the_demo_logs(tmp_path, scenario_dir)
         assert a["timestamp_ns"] == b["timestamp_ns"]
     assert scen[("second-scenario", 0)]["ego_x"] == log[(DEMO_LOG.name, 0)]["ego_x"]
     assert second.name == "second-scenario"
+
+
+def test_scenario_ego_future_from_its_own_timesteps(tmp_path, scenario_dir):
+    """A scenario's ego future: at 10 Hz, waypoint k (t + 0.5 k s) is the AV's state 5 k timesteps on,
+    rotated into the frame's heading; valid up to the scenario's last timestep. Pinned against the
+    scenario file read with pyarrow alone."""
+    cfg = config_from_dict({
+        "frames": {"source": "av2-scenario", "logs": [str(scenario_dir)]},
+        "hd": {}, "output": {"frames_per_shard": 200},
+    })
+    assert extract(cfg, tmp_path / "out").ok
+    rows = _shard_rows(tmp_path / "out")
+    raw = pq.read_table(next(scenario_dir.glob("scenario_*.parquet"))).to_pandas()
+    av = raw[raw["track_id"] == "AV"].sort_values("timestep")
+    px, py, hd = (av[c].to_numpy(np.float64) for c in ("position_x", "position_y", "heading"))
+    last = len(px) - 1
+    for t in (0, 40, 100, last):
+        row = rows[(SID, t)]
+        c, s = np.cos(hd[t]), np.sin(hd[t])
+        for k in range(1, 7):
+            j = t + 5 * k
+            assert row["ego_future_valid"][k - 1] == (j <= last), (t, k)
+            if j <= last:
+                dx, dy = px[j] - px[t], py[j] - py[t]
+                want = (c * dx + s * dy, -s * dx + c * dy)
+                np.testing.assert_allclose(row["ego_future"][k - 1], want, atol=1e-3)
+        assert row["command"] in ("turn_left", "turn_right", "go_straight")
+        assert row["ego_absent_reason"] is None
