@@ -20,7 +20,7 @@ from priorkit import extract, load_config
 from priorkit.errors import ConfigError, PriorkitError
 from priorkit.geometry.projection import av2_city_crs
 from priorkit.shards.files import sha256_of_file
-from priorkit.shards.manifest import load_manifest
+from priorkit.shards.manifest import MANIFEST_NAME, load_manifest
 from priorkit.shards.schema import read_metadata
 from priorkit.sources.osm import project_roads, read_osm_roads
 
@@ -209,18 +209,21 @@ def test_a_killed_run_keeps_finished_shards_and_the_rerun_finishes(tmp_path):
     )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        if (out / "_manifest.json").exists() and len(load_manifest(out).shards) >= 3:
+        if len(list(out.glob("*.parquet"))) >= 3:
             break
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    killed = load_manifest(out)  # still valid JSON: written atomically
-    assert 3 <= len(killed.shards) < 120, "the run finished before it could be killed; make the log longer"
-    for name, entry in killed.shards.items():
+    finished = {p.name for p in out.glob("*.parquet")}  # each renamed into place whole
+    assert 3 <= len(finished) < 120, "the run finished before it could be killed; make the log longer"
+    # The manifest is a checkpoint (at most every 2 s): still valid JSON, written atomically, and every
+    # shard it lists is intact; shards finished after it are adopted by the rerun, not redone.
+    killed = load_manifest(out) if (out / MANIFEST_NAME).exists() else None
+    for name, entry in (killed.shards.items() if killed else ()):
         assert sha256_of_file(out / name) == entry.sha256
     report = extract(load_config(config), out)
     assert report.ok
-    assert len(report.skipped) >= len(killed.shards)
+    assert set(report.skipped) | set(report.adopted) >= finished, (sorted(finished)[:3], report.skipped[:3], report.adopted[:3])
     final = load_manifest(out)
     assert len(final.shards) == 120 and sum(e.frames for e in final.shards.values()) == 6_000
     assert not list(out.glob(".*.tmp-*"))

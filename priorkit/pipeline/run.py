@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -229,26 +230,28 @@ def _extract_locked(
     _check_fetched(config, [frames_by_log[k] for k in frames_by_log], allow_missing, report)
     if isinstance(progress, RunProgress):
         progress.planned(tasks, frames_by_log)
-    if executor == "ray" and tasks:
-        from priorkit.executors import run_on_ray
+    try:
+        if executor == "ray" and tasks:
+            from priorkit.executors import run_on_ray
 
-        rows = [
-            {"entry": entries[log_id], "log_id": log_id, "shard_index": i, "positions": p.tolist()}
-            for log_id, i, p in tasks
-        ]
-        # Workers on other machines resolve the folder from its URI (a local path: made absolute).
-        where = out_dir.uri if not out_dir.is_local or "://" in out_dir.uri else str(out_dir.local_path)
-        for row in run_on_ray(rows, ShardWriter, (config, where), workers, ray_address):
-            state.record(result_from_row(row))
-    elif tasks:
-        set_local_writer(ShardWriter(config, out_dir, frames_by_log))  # forked workers inherit it, frames and all
-        try:
-            for result in run_tasks(local_task, tasks, workers):
-                state.record(result)
-        finally:
-            set_local_writer(None)
-    manifest.failures = report.failures
-    manifest.save(out_dir)
+            rows = [
+                {"entry": entries[log_id], "log_id": log_id, "shard_index": i, "positions": p.tolist()}
+                for log_id, i, p in tasks
+            ]
+            # Workers on other machines resolve the folder from its URI (a local path: made absolute).
+            where = out_dir.uri if not out_dir.is_local or "://" in out_dir.uri else str(out_dir.local_path)
+            for row in run_on_ray(rows, ShardWriter, (config, where), workers, ray_address):
+                state.record(result_from_row(row))
+        elif tasks:
+            set_local_writer(ShardWriter(config, out_dir, frames_by_log))  # forked workers inherit it, frames and all
+            try:
+                for result in run_tasks(local_task, tasks, workers):
+                    state.record(result)
+            finally:
+                set_local_writer(None)
+    finally:  # also when interrupted: what finished since the last checkpoint is recorded
+        manifest.failures = report.failures
+        manifest.save(out_dir)
     report.presence = _presence_over(manifest, set(run_logs))
     write_dataset_card(out_dir)  # _dataset_card.md (issue 13); never fails the run
     return report
@@ -337,7 +340,14 @@ def _presence_over(manifest: Manifest, log_ids: set[str]) -> dict[str, dict[str,
 
 @dataclass
 class _RunState:
-    """The driver's side of a run: records each finished shard and saves the manifest at once."""
+    """The driver's side of a run: records each finished shard and checkpoints the manifest.
+
+    The manifest is rewritten whole, so saving it after every shard costs O(shards) each time and O(shards²)
+    over a run (70 ms a save by the end of a 500-log fleet run, serial in the driver). It is saved at most
+    every ``save_interval_s`` instead, and always at the run's end: a shard finished after the last save of
+    a killed run is still on disk (or in the store) with its metadata, and the rerun adopts it
+    (:func:`~priorkit.pipeline.outdir.adopt_shards`), so nothing finished is lost or redone.
+    """
 
     manifest: Manifest
     report: ExtractReport
@@ -345,6 +355,8 @@ class _RunState:
     progress: Callable[[int, int], None] | None
     total: int = 0
     formats: tuple[str, ...] = ("parquet",)
+    save_interval_s: float = 2.0
+    _last_save: float = field(default_factory=time.monotonic)
 
     def record(self, result: ShardResult) -> None:
         name = shard_stem(result.log_id, result.shard_index)
@@ -357,7 +369,9 @@ class _RunState:
                 self.report.written.append(entry)
             self.report.frames_written += result.frames
         self.manifest.failures = self.report.failures
-        self.manifest.save(self.out_dir)
+        if time.monotonic() - self._last_save >= self.save_interval_s:
+            self.manifest.save(self.out_dir)
+            self._last_save = time.monotonic()
         if isinstance(self.progress, RunProgress):
             self.progress.shard_done(result)
         elif self.progress is not None:
