@@ -490,7 +490,7 @@ def plan(config: Path = CONFIG, as_json: bool = _json_option("one object per log
 @app.command(cls=_Command)
 @_handles_errors
 def inspect(out_dir: uri = OUT_DIR, as_json: bool = _json_option("the summary as one object"),
-            card: bool = typer.Option(False, "--card", help="Print the folder's dataset card (_dataset_card.md; "
+            card: bool = typer.Option(False, "--card", help="Print the folder's dataset card (__priorkit__/dataset_card.md; "
                                       "rendered from the shards where the folder has none)."),
             verbose: int = VERBOSE, quiet: bool = QUIET) -> None:
     """Summarise shards: frames, logs, presence per prior with absence reasons, polylines per class, window, CRS."""

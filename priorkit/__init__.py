@@ -9,7 +9,7 @@ The public API::
     from priorkit import load_config, extract
     config = load_config("examples/pittsburgh/demo.toml")
     print(plan(config))                 # what would be done, per log
-    report = extract(config, "out/")    # shards + _manifest.json
+    report = extract(config, "out/")    # shards + __priorkit__/manifest.json
     assert validate_dir("out/").ok
 """
 

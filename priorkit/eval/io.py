@@ -256,10 +256,9 @@ def parquet_shards(shard_dir: str | Path) -> tuple[Path, list[Path]]:
     Raises:
         EvalError / ShardError: no manifest, or no Parquet shard in it.
     """
-    from priorkit.shards.manifest import MANIFEST_NAME, load_manifest
+    from priorkit.shards.manifest import load_manifest, output_folder
 
-    path = Path(shard_dir)
-    root = path.parent if path.name == MANIFEST_NAME else path
+    root = Path(output_folder(Path(shard_dir)))
     manifest = load_manifest(root)
     names = sorted(e.name for e in manifest.shards.values() if e.format == "parquet")
     if not names:

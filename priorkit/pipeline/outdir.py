@@ -19,8 +19,9 @@ from priorkit.config import RunConfig
 from priorkit.errors import ConfigError, ShardError
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import (
-    LEGACY_MANIFEST_NAME,
-        MANIFEST_NAME,
+    MANIFEST_NAMES,
+    MCAP_DIR,
+    META_DIR,
     Manifest,
     ShardEntry,
     incomplete_reasons,
@@ -114,11 +115,11 @@ def prepare_out_dir(out_dir: "Path | str | Location", config: RunConfig, overwri
     )
     if out.is_local:
         root = out.local_path
-        for tmp in [*root.glob(".*.tmp-*"), *root.glob("_mcap/.*.tmp-*")]:
+        for tmp in [*root.glob(".*.tmp-*"), *root.glob(f"{META_DIR}/.*.tmp-*"), *root.glob(f"{MCAP_DIR}/.*.tmp-*")]:
             tmp.unlink()  # leftovers of a killed run (this run holds the lock: no other is writing)
     # (an object store has no temporary objects: a shard is uploaded once under its final key)
     out_dir = out.display()
-    if not out.exists(MANIFEST_NAME) and not out.exists(LEGACY_MANIFEST_NAME):
+    if not any(out.exists(name) for name in MANIFEST_NAMES):
         return fresh
     if overwrite:
         try:

@@ -32,7 +32,7 @@ from priorkit.pipeline.outdir import (
 from priorkit.pipeline.progress import RunProgress
 from priorkit.pipeline.writer import ShardResult, ShardWriter, local_task, result_from_row, set_local_writer
 from priorkit.shards.card import write_dataset_card
-from priorkit.shards.manifest import MANIFEST_NAME, Manifest, ShardEntry, shard_file_name, shard_stem
+from priorkit.shards.manifest import MANIFEST_NAME, META_DIR, Manifest, ShardEntry, shard_file_name, shard_stem
 from priorkit.sources.logs import LogFrames
 from priorkit.sources.osm_log import open_extracts
 from priorkit.storage import LOCK_NAME, Location, OutputLock, ensure_inputs, location
@@ -136,7 +136,7 @@ def extract(
             return _extract_locked(config, out, overwrite, workers, executor, ray_address, progress, allow_missing)
     except MissingFetchError:
         # Refused before writing anything: leave no empty folder (or manifest object) behind.
-        if created and out.is_local and {p.name for p in out.local_path.iterdir()} <= {LOCK_NAME, MANIFEST_NAME}:
+        if created and out.is_local and {p.name for p in out.local_path.iterdir()} <= {LOCK_NAME, META_DIR}:
             shutil.rmtree(out.local_path, ignore_errors=True)
         elif created and not out.is_local:
             out.delete(MANIFEST_NAME)
@@ -250,7 +250,7 @@ def _extract_locked(
     manifest.failures = report.failures
     manifest.save(out_dir)
     report.presence = _presence_over(manifest, set(run_logs))
-    write_dataset_card(out_dir)  # _dataset_card.md (issue 13); never fails the run
+    write_dataset_card(out_dir)  # __priorkit__/dataset_card.md (issue 13); never fails the run
     return report
 
 

@@ -1,4 +1,5 @@
-"""The dataset card of an output folder: ``_dataset_card.md``, ready to publish as a dataset hub's ``README.md``.
+"""The dataset card of an output folder: ``__priorkit__/dataset_card.md``, ready to publish as a dataset hub's
+``README.md``.
 
 :func:`render_card` builds it from the manifest and the shards' small columns (:func:`~priorkit.shards.summary.summarize`):
 YAML front matter in the Hugging Face dataset card format (``pretty_name``, ``license`` identifiers
@@ -27,7 +28,9 @@ __all__ = ["CARD_NAME", "render_card", "write_dataset_card", "licence_ids"]
 
 log = logging.getLogger(__name__)
 
-CARD_NAME = "_dataset_card.md"
+#: The card, relative to the output folder: beside the manifest in ``__priorkit__/``, which every Parquet
+#: dataset reader skips (a ``README.md`` at the top would be read as a shard by pyarrow and pandas).
+CARD_NAME = "__priorkit__/dataset_card.md"
 
 #: Licence names as attributions spell them -> Hugging Face licence identifiers.
 _LICENCES = (
@@ -173,18 +176,25 @@ def render_card(out_dir: "str | Path | Location") -> str:
         "",
         "## Reading it",
         "",
+        "The Parquet shards lie at the top of the folder. priorkit's own files are in `__priorkit__/` (this card",
+        "and the manifest), MCAP twins (where written) in `__mcap__/`; every reader below skips both folders.",
+        "",
         "```python",
         "import pandas as pd; df = pd.read_parquet(\"DIR\")                       # or pyarrow.dataset.dataset(\"DIR\")",
+        "import duckdb; rel = duckdb.sql(\"select * from read_parquet('DIR/*.parquet')\")",
         "import datasets; ds = datasets.load_dataset(\"parquet\", data_dir=\"DIR\")",
         "from priorkit.torch import PriorDataset, PriorStore                      # the batch contract",
         "```",
+        "",
+        "To publish the folder on a dataset hub, upload it with this card as the repository's `README.md`",
+        "(its `configs` name the top-level `*.parquet` files as the data).",
         "",
     ]
     return "\n".join(lines)
 
 
 def write_dataset_card(out_dir: "str | Path | Location") -> str | None:
-    """Write :func:`render_card` to ``out_dir/_dataset_card.md`` (a local file atomically, an object in one
+    """Write :func:`render_card` to ``out_dir/__priorkit__/dataset_card.md`` (a local file atomically, an object in one
     upload); returns where it went (redacted), or None, with a WARNING, where it cannot be made (a card
     never fails a run)."""
     from priorkit.storage import location

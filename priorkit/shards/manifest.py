@@ -21,8 +21,13 @@ if TYPE_CHECKING:
     from priorkit.storage import Location
 
 __all__ = [
+    "META_DIR",
     "MANIFEST_NAME",
+    "PREVIOUS_MANIFEST_NAMES",
     "LEGACY_MANIFEST_NAME",
+    "MANIFEST_NAMES",
+    "manifest_folder",
+    "output_folder",
     "ShardEntry",
     "Manifest",
     "shard_index_of",
@@ -34,11 +39,21 @@ __all__ = [
     "shard_file_name",
 ]
 
-#: The manifest's name: a leading underscore, so Parquet readers (pyarrow, pandas, DuckDB, Spark) that
-#: open the folder as a dataset skip it.
-MANIFEST_NAME = "_manifest.json"
-#: Its name in priorkit 0.1 (still read; replaced by :data:`MANIFEST_NAME` on the next save).
+#: The folder of priorkit's own files in an output folder (the manifest, the dataset card). Every reader
+#: that opens the folder as one Parquet dataset skips it: pyarrow (and pandas, Spark) skip names starting
+#: with ``_`` or ``.``; Hugging Face ``datasets`` skips only hidden names and folders starting with ``__``;
+#: DuckDB's folder form reads ``*.parquet`` files only. A visible name, so ``ls`` shows it.
+META_DIR = "__priorkit__"
+#: The manifest, relative to the output folder.
+MANIFEST_NAME = f"{META_DIR}/manifest.json"
+#: Where older versions kept the manifest (at the top of the folder), newest first: ``_manifest.json``
+#: (0.2 before this layout), ``manifest.json`` (0.1). Still read where the new one is absent; the next
+#: save writes :data:`MANIFEST_NAME` and removes them.
+PREVIOUS_MANIFEST_NAMES = ("_manifest.json", "manifest.json")
+#: The 0.1 name (one of :data:`PREVIOUS_MANIFEST_NAMES`).
 LEGACY_MANIFEST_NAME = "manifest.json"
+#: Every name a manifest is read under, in the order they are looked for.
+MANIFEST_NAMES = (MANIFEST_NAME, *PREVIOUS_MANIFEST_NAMES)
 MANIFEST_VERSION = 1
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -53,16 +68,48 @@ def shard_stem(log_id: str, shard_index: int) -> str:
     return f"{_UNSAFE.sub('_', log_id)}-{shard_index:05d}"
 
 
-#: Where MCAP shards go when a run also writes Parquet: a folder Parquet dataset readers skip (``_``).
-MCAP_DIR = "_mcap"
+#: Where MCAP shards go when a run also writes Parquet: a folder every Parquet dataset reader skips
+#: (``__``: pyarrow, pandas and Hugging Face ``datasets`` alike; see :data:`META_DIR`).
+MCAP_DIR = "__mcap__"
+
+
+def manifest_folder(path: "str | Path") -> "str | Path | None":
+    """The output folder whose manifest ``path`` names, or None where ``path`` names no manifest file.
+
+    ``DIR/__priorkit__/manifest.json``, ``DIR/_manifest.json`` and ``DIR/manifest.json`` all give ``DIR``.
+    ``path`` is a local path (a :class:`~pathlib.Path` comes back) or a URI / ``/``-separated string (a
+    string comes back, without a trailing ``/``). Only the name is looked at: whether the file exists is
+    the caller's question.
+    """
+    if isinstance(path, Path):
+        if path.name == "manifest.json" and path.parent.name == META_DIR:
+            return path.parent.parent
+        return path.parent if path.name in PREVIOUS_MANIFEST_NAMES else None
+    text = str(path).rstrip("/")
+    if text.endswith("/" + MANIFEST_NAME) or text == MANIFEST_NAME:
+        return text[: -len(MANIFEST_NAME)].rstrip("/")
+    head, _, name = text.rpartition("/")
+    return head if name in PREVIOUS_MANIFEST_NAMES else None
+
+
+def output_folder(path: "str | Path") -> "str | Path":
+    """The output folder a user means by ``path``: the folder itself, or its manifest file in any layout
+    (:func:`manifest_folder`; a local folder that happens to carry a manifest's name is taken as a folder).
+    A local path comes back as a :class:`~pathlib.Path`, a URI as a string."""
+    from priorkit.storage import is_uri
+
+    if is_uri(str(path)):
+        return manifest_folder(str(path)) or str(path).rstrip("/")
+    p = Path(path)
+    folder = None if p.is_dir() else manifest_folder(p)
+    return p if folder is None else folder
 
 
 def shard_file_name(log_id: str, shard_index: int, fmt: str, formats: "tuple[str, ...] | list[str]") -> str:
     """The file name (relative to the output folder) of a shard in format ``fmt`` for a run writing ``formats``.
 
     Parquet shards lie at the top of the folder; MCAP shards too when the run writes MCAP only, else under
-    ``_mcap/`` so that every file at the top that is not a Parquet shard starts with ``_`` or ``.`` (Parquet
-    readers opening the folder as a dataset skip those).
+    ``__mcap__/``, so that a reader opening the folder as one Parquet dataset finds Parquet shards only.
     """
     name = f"{shard_stem(log_id, shard_index)}.{fmt}"
     if fmt != "parquet" and "parquet" in formats:
@@ -126,19 +173,21 @@ class Manifest:
         }
 
     def save(self, out_dir: "Path | str | Location") -> None:
-        """Write ``_manifest.json`` whole (a local file through a rename, an object in one upload), and drop
-        a 0.1 ``manifest.json`` it replaces."""
+        """Write ``__priorkit__/manifest.json`` whole (a local file through a rename, an object in one
+        upload), then drop a manifest of an older layout it replaces (``_manifest.json``, 0.1's
+        ``manifest.json``)."""
         from priorkit.storage import location
 
         where = location(out_dir)
         where.write_bytes(MANIFEST_NAME, (json.dumps(self.to_json(), indent=1) + "\n").encode())
-        if where.is_local:
-            (where.local_path / LEGACY_MANIFEST_NAME).unlink(missing_ok=True)
-        elif where.exists(LEGACY_MANIFEST_NAME):
-            where.delete(LEGACY_MANIFEST_NAME)
+        for old in PREVIOUS_MANIFEST_NAMES:
+            if where.is_local:
+                (where.local_path / old).unlink(missing_ok=True)
+            elif where.exists(old):
+                where.delete(old)
 
     def find(self, log_id: str, shard_index: int, fmt: str) -> ShardEntry | None:
-        """The entry of one shard's file in one format, wherever it lies (``stem.mcap`` or ``_mcap/stem.mcap``)."""
+        """The entry of one shard's file in one format, wherever it lies (``stem.mcap`` or ``__mcap__/stem.mcap``)."""
         for name in (shard_file_name(log_id, shard_index, fmt, ("parquet", fmt)),
                      shard_file_name(log_id, shard_index, fmt, (fmt,))):
             entry = self.shards.get(name)
@@ -173,15 +222,18 @@ def incomplete_reasons(entry: ShardEntry, reasons: frozenset[str] | set[str]) ->
 
 
 def manifest_path(out_dir: Path) -> Path:  # local folders only
-    """The manifest file of an output folder: ``_manifest.json``, or a 0.1 ``manifest.json`` if only it exists."""
+    """The manifest file of an output folder: ``__priorkit__/manifest.json``, else the first of the older
+    names (:data:`PREVIOUS_MANIFEST_NAMES`) that exists, else the new name (which does not exist)."""
     out_dir = Path(out_dir)
-    new = out_dir / MANIFEST_NAME
-    old = out_dir / LEGACY_MANIFEST_NAME
-    return old if not new.exists() and old.exists() else new
+    for name in MANIFEST_NAMES:
+        if (out_dir / name).is_file():
+            return out_dir / name
+    return out_dir / MANIFEST_NAME
 
 
 def load_manifest(path: Path) -> Manifest:
-    """Read a manifest (``path`` is the file or its folder; ``_manifest.json``, or 0.1's ``manifest.json``).
+    """Read a manifest (``path`` is the file or its folder: ``__priorkit__/manifest.json``, or an older
+    layout's ``_manifest.json`` / 0.1's ``manifest.json`` at the top).
 
     Raises:
         ShardError: missing or unreadable manifest.
@@ -193,13 +245,13 @@ def load_manifest(path: Path) -> Manifest:
     path = Path(path)
     if path.is_dir():
         path = manifest_path(path)
-    elif path.exists() and path.name not in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
+    elif path.exists() and manifest_folder(path) is None:
         raise ShardError(f"{path} is a file, not an output folder; pass the --out folder of `priorkit extract`")
-    elif not path.exists() and path.name not in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
+    elif not path.exists() and manifest_folder(path) is None:
         raise ShardError(f"{path} does not exist; pass the --out folder of `priorkit extract`")
     if not path.exists():
         raise ShardError(
-            f"{path} does not exist; is {path.parent} a priorkit output folder (the --out of `priorkit extract`)?"
+            f"{path} does not exist; is {manifest_folder(path)} a priorkit output folder (the --out of `priorkit extract`)?"
         )
     try:
         return Manifest.from_json(json.loads(path.read_text(encoding="utf-8")))
@@ -212,25 +264,29 @@ def _load_remote_manifest(where: "Location | str") -> Manifest:
     from priorkit.storage import Location, location
 
     loc = location(where)
-    name = MANIFEST_NAME
-    if loc.key().endswith("/" + MANIFEST_NAME) or loc.key().endswith("/" + LEGACY_MANIFEST_NAME):
-        name = loc.key().rsplit("/", 1)[1]
-        loc = Location(loc.uri.rstrip("/").rsplit("/", 1)[0])
+    names = MANIFEST_NAMES
+    folder = manifest_folder(loc.uri)
+    if folder is not None:  # the manifest object itself was given: read that one
+        names = (loc.uri.rstrip("/")[len(folder):].lstrip("/"),)
+        loc = Location(folder)
+    name = names[0]
     # A run rewrites the manifest object after each shard. An object store replaces it atomically, but
     # pyarrow reads an object as a size request then ranged reads: a rewrite in between gives a mix of two
     # versions. Such a read does not parse; read again (a manifest that stays unparsable is corrupt).
     for attempt in range(6):
-        try:
-            data = loc.read_bytes(name)
-        except FileNotFoundError:
+        data = None
+        for candidate in names:
             try:
-                data = loc.read_bytes(LEGACY_MANIFEST_NAME)
-                name = LEGACY_MANIFEST_NAME
+                data = loc.read_bytes(candidate)
             except FileNotFoundError:
-                raise ShardError(
-                    f"{loc.display(MANIFEST_NAME)} does not exist; is {loc.display()} a priorkit output folder "
-                    "(the --out of `priorkit extract`)?"
-                ) from None
+                continue
+            name = candidate
+            break
+        if data is None:
+            raise ShardError(
+                f"{loc.display(names[0])} does not exist; is {loc.display()} a priorkit output folder "
+                "(the --out of `priorkit extract`)?"
+            )
         try:
             return Manifest.from_json(json.loads(data.decode("utf-8")))
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:

@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from priorkit.errors import ShardError
-from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, load_manifest
+from priorkit.shards.manifest import load_manifest, output_folder
 from priorkit.shards.parquet import read_parquet_shard
 from priorkit.storage import Location, is_uri
 from priorkit.shards.schema import PRESENCE_FIELDS, FrameRecord, table_to_records
@@ -26,16 +26,10 @@ _SUMMARY_COLUMNS = ["log_id", "frame_source", "split", "sd_class", "hd_class", "
 
 def _folder(out_dir: "str | Path | Location") -> "Location":
     """The output folder (a path or a URI), also where its manifest file was given
-    (``inspect out/demo/_manifest.json``)."""
+    (``inspect out/demo/__priorkit__/manifest.json``, or an older layout's ``out/demo/_manifest.json``)."""
     if isinstance(out_dir, Location):
         return out_dir
-    text = str(out_dir)
-    if not is_uri(text):
-        p = Path(text)
-        return Location(str(p.parent if p.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) and p.is_file() else p))
-    if text.rstrip("/").rsplit("/", 1)[-1] in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
-        text = text.rstrip("/").rsplit("/", 1)[0]
-    return Location(text)
+    return Location(str(output_folder(out_dir if is_uri(str(out_dir)) else Path(out_dir))))
 
 
 def _manifest(where: "Location") -> Any:

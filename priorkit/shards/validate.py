@@ -24,7 +24,16 @@ from priorkit.errors import PriorkitError, SchemaError
 from priorkit.shards.card import CARD_NAME
 from priorkit.shards.files import sha256_of_file
 from priorkit.storage import LOCK_NAME, is_uri
-from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, MCAP_DIR, Manifest, ShardEntry, load_manifest, manifest_path
+from priorkit.shards.manifest import (
+    MANIFEST_NAMES,
+    MCAP_DIR,
+    META_DIR,
+    Manifest,
+    ShardEntry,
+    load_manifest,
+    manifest_path,
+    output_folder,
+)
 from priorkit.shards.schema import SCHEMA_VERSION, arrow_schema, check_version, read_metadata
 
 __all__ = ["Problem", "ValidationReport", "validate_dir", "PROBLEM_KINDS"]
@@ -243,14 +252,20 @@ def _without_hints(message: str) -> str:
     return _HINT.sub("", message).strip()
 
 
+#: priorkit's own files in an output folder besides its shards (an older layout's manifest too: the next
+#: extract removes it).
+_OWN_FILES = frozenset({*MANIFEST_NAMES, LOCK_NAME, CARD_NAME})
+
+
 def _check_foreign(report: ValidationReport, out_dir: Path, manifest: Manifest) -> None:
     listed = set(manifest.shards)
     children = sorted(out_dir.iterdir())
-    if (out_dir / MCAP_DIR).is_dir():  # the MCAP twins of a run writing Parquet too
-        children = [c for c in children if c.name != MCAP_DIR] + sorted((out_dir / MCAP_DIR).iterdir())
+    for sub in (META_DIR, MCAP_DIR):  # priorkit's files; the MCAP twins of a run writing Parquet too
+        if (out_dir / sub).is_dir():
+            children = [c for c in children if c.name != sub] + sorted((out_dir / sub).iterdir())
     for child in children:
         name = child.relative_to(out_dir).as_posix()
-        if name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME, LOCK_NAME, CARD_NAME) or name in listed:
+        if name in _OWN_FILES or name in listed:
             continue
         if _TEMPORARY.match(child.name):
             report.add(child, "leftover", "an unfinished temporary file of a killed run; delete it "
@@ -271,9 +286,7 @@ def validate_dir(out_dir: str | Path, *, deep: bool = True) -> ValidationReport:
     """
     if is_uri(str(out_dir)):
         return _validate_remote(str(out_dir), deep)
-    out_dir = Path(out_dir)
-    if out_dir.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) and out_dir.is_file():
-        out_dir = out_dir.parent  # the folder's manifest given for the folder
+    out_dir = Path(output_folder(Path(out_dir)))  # the folder's manifest given for the folder
     report = ValidationReport(out_dir, deep=deep)
     if out_dir.is_file():
         report.add(out_dir, "missing", "a file, not an output folder; pass the --out folder of `priorkit extract`")
@@ -321,11 +334,9 @@ def _validate_remote(uri: str, deep: bool) -> ValidationReport:
     import shutil
     import tempfile
 
-    from priorkit.storage import Location, location
+    from priorkit.storage import Location
 
-    where = location(uri)
-    if where.key().rsplit("/", 1)[-1] in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
-        where = Location(where.uri.rstrip("/").rsplit("/", 1)[0])
+    where = Location(str(output_folder(uri)))
     shown = where.display()
     tmp = Path(tempfile.mkdtemp(prefix="priorkit-validate-"))
     try:
@@ -340,7 +351,7 @@ def _validate_remote(uri: str, deep: bool) -> ValidationReport:
             report.add(shown, "missing", "no such folder (no object under this prefix); pass the --out of `priorkit extract`")
             return report
         listed: set[str] = set()
-        for manifest_name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
+        for manifest_name in MANIFEST_NAMES:
             if manifest_name in files:
                 where.download(manifest_name, tmp / manifest_name)
                 try:
@@ -349,7 +360,7 @@ def _validate_remote(uri: str, deep: bool) -> ValidationReport:
                     pass
                 break
         for name in files:
-            if name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME):
+            if name in MANIFEST_NAMES:
                 continue
             target = tmp / name
             if name in listed:

@@ -44,7 +44,7 @@ from priorkit.errors import PriorkitError, SchemaError, ShardError
 from priorkit.geometry.polylines import resample_pieces
 from priorkit.priors.base import PRIOR_NAMES
 from priorkit.shards.files import sha256_of_file
-from priorkit.shards.manifest import LEGACY_MANIFEST_NAME, MANIFEST_NAME, ShardEntry, load_manifest
+from priorkit.shards.manifest import ShardEntry, load_manifest, output_folder
 from priorkit.shards.schema import EGO_COLUMNS, NO_EGO_IN_V1_0
 from priorkit.storage import Location, ShardCache, is_uri, location
 
@@ -228,7 +228,7 @@ class PriorDataset(Dataset):
     """Map-style dataset over the shards of an output folder: one sample per frame (see module doc).
 
     Args:
-        root_or_manifest: the output folder of ``priorkit extract``, or its ``_manifest.json``.
+        root_or_manifest: the output folder of ``priorkit extract``, or its ``__priorkit__/manifest.json``.
         priors: which priors to read, a subset of ("hd", "sd", "satellite", "sd_raster"); the others are
             not read and are reported absent.
         max_polylines: keep at most this many polylines per vector prior (the ones nearest to the ego,
@@ -268,11 +268,12 @@ class PriorDataset(Dataset):
         shard_cache_bytes: int = 4 << 30,
     ) -> None:
         if is_uri(str(root_or_manifest)):  # a folder on an object store: shards are downloaded as needed
-            text = str(root_or_manifest).rstrip("/")
-            root = text.rsplit("/", 1)[0] if text.rsplit("/", 1)[-1] in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) else text
+            root = output_folder(str(root_or_manifest))
         else:
             path = Path(root_or_manifest)
-            root = path.parent if path.is_file() or path.name in (MANIFEST_NAME, LEGACY_MANIFEST_NAME) else path
+            root = output_folder(path)
+            if root == path and path.is_file():  # a file beside the manifest (as before): its folder
+                root = path.parent
         self._folder = location(str(root))
         self._shard_cache = ShardCache(self._folder, Path(shard_cache_dir) if shard_cache_dir else None, shard_cache_bytes)
         priors = tuple(priors)

@@ -49,7 +49,7 @@ class PriorStore:
     """Random access to the frames of an output folder by (``log_id``, ``timestamp_ns``).
 
     Args:
-        root_or_manifest: the output folder of ``priorkit extract`` (a local path or a URI), or its ``_manifest.json``.
+        root_or_manifest: the output folder of ``priorkit extract`` (a local path or a URI), or its ``__priorkit__/manifest.json``.
         priors, max_polylines, decode_images, gt_points, verify_sha256, shard_cache_dir, shard_cache_bytes: as for
             :class:`PriorDataset`
             (a sample is the same dict).
