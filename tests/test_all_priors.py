@@ -127,8 +127,8 @@ def test_plan_fetch_extract_with_every_prior(tmp_path, monkeypatch):
     manifest = load_manifest(out)
     for name in sorted(n for n in manifest.shards if n.endswith(".mcap")):
         table, md = read_mcap_shard(out / name)
-        assert name.startswith("_mcap/")  # beside Parquet, MCAP shards live where Parquet readers skip them
-        twin = pq.read_table(out / name[len("_mcap/"):].replace(".mcap", ".parquet"))
+        assert name.startswith("__mcap__/")  # beside Parquet, MCAP shards live where Parquet readers skip them
+        twin = pq.read_table(out / name[len("__mcap__/"):].replace(".mcap", ".parquet"))
         assert table.to_pylist() == twin.to_pylist()
     valid = runner.invoke(app, ["validate", str(out)])
     assert valid.exit_code == 0 and "ok" in valid.output

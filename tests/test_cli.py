@@ -124,7 +124,7 @@ def test_data_and_path_problems_exit_1_with_one_line(tmp_path, demo_out):
         (["extract", str(DEMO), "--out", str(afile)], "is a file"),
         (["render", str(demo_out), "--frame", "5", "--out", str(afile / "x.png")], "lies under a file"),
         (["render", str(demo_out), "--frame", "999", "--out", str(tmp_path / "x.png")], "has no frame 999"),
-        (["inspect", str(tmp_path)], "_manifest.json does not exist"),
+        (["inspect", str(tmp_path)], "__priorkit__/manifest.json does not exist"),
         (["validate", str(tmp_path / "nowhere")], "no such folder"),
         (["plan", str(afile)], "is not valid TOML"),
     ]
@@ -473,18 +473,20 @@ def test_the_sd_raster_is_what_docs_schema_says(demo_out):
 
 # ------------------------------------------------------------------- found by the second new-user trial
 def test_the_manifest_file_stands_for_its_folder(demo_out, tmp_path):
-    manifest = demo_out / "_manifest.json"
+    manifest = demo_out / "__priorkit__" / "manifest.json"
     text = runner.invoke(app, ["inspect", str(manifest)])
     assert text.exit_code == 0 and f"{demo_out}: 160 frames" in text.stdout
     assert runner.invoke(app, ["render", str(manifest), "--frame", "3", "--out", str(tmp_path / "f.png")]).exit_code == 0
     valid = runner.invoke(app, ["validate", str(manifest)])
     assert valid.exit_code == 0 and valid.stdout.startswith(f"{demo_out}: 2 shard(s)")
+    card = runner.invoke(app, ["inspect", str(manifest), "--card"])
+    assert card.exit_code == 0 and card.stdout == (demo_out / "__priorkit__" / "dataset_card.md").read_text()
     other = runner.invoke(app, ["validate", str(DEMO)])
     assert other.exit_code == EXIT_DATA
     assert _lines(other.stderr) == [f"error: {DEMO}: a file, not an output folder; pass the --out folder of `priorkit extract`"]
     empty = runner.invoke(app, ["validate", str(tmp_path)])
     (line,) = _lines(empty.stderr)
-    assert line.count(str(tmp_path / "_manifest.json")) == 1  # the path once, not twice
+    assert line.count(str(tmp_path / "__priorkit__" / "manifest.json")) == 1  # the path once, not twice
 
 
 def test_priorkit_torch_without_torch_says_how_to_install_it():

@@ -19,6 +19,7 @@ import pytest
 
 from priorkit.config import load_config
 from priorkit.pipeline import extract
+from priorkit.shards.manifest import MCAP_DIR
 from priorkit.shards.mcap import read_mcap_shard
 
 GOLDEN = Path(__file__).parent / "data" / "golden"
@@ -81,7 +82,7 @@ def test_shards_keep_their_bytes(tiles: Path, name: str, max_len: str | None) ->
         # max_polyline_length_m, the OSM extract's node counts).
         assert _contained(_metadata(old_path), _metadata(new_path)) == []
         # The MCAP twin carries the same rows as its Parquet shard.
-        mcap, _ = read_mcap_shard(new_path.parent / "_mcap" / new_path.with_suffix(".mcap").name)
+        mcap, _ = read_mcap_shard(new_path.parent / MCAP_DIR / new_path.with_suffix(".mcap").name)
         assert mcap.select(new.schema.names).equals(new)
     if max_len == "inf":
         assert changed == set()

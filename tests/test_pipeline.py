@@ -20,7 +20,7 @@ from priorkit import extract, load_config
 from priorkit.errors import ConfigError, PriorkitError
 from priorkit.geometry.projection import av2_city_crs
 from priorkit.shards.files import sha256_of_file
-from priorkit.shards.manifest import load_manifest
+from priorkit.shards.manifest import MANIFEST_NAME, load_manifest
 from priorkit.shards.schema import read_metadata
 from priorkit.sources.osm import project_roads, read_osm_roads
 
@@ -209,7 +209,7 @@ def test_a_killed_run_keeps_finished_shards_and_the_rerun_finishes(tmp_path):
     )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        if (out / "_manifest.json").exists() and len(load_manifest(out).shards) >= 3:
+        if (out / MANIFEST_NAME).exists() and len(load_manifest(out).shards) >= 3:
             break
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
@@ -268,7 +268,7 @@ def test_two_logs_with_one_id_are_refused_not_mixed(tmp_path):
 def test_overwrite_repairs_a_corrupt_manifest(tmp_path):
     cfg = load_config(DEMO)
     extract(cfg, tmp_path)
-    (tmp_path / "_manifest.json").write_text("{ not json")
+    (tmp_path / MANIFEST_NAME).write_text("{ not json")
     with pytest.raises(PriorkitError, match="corrupt"):
         extract(cfg, tmp_path)
     report = extract(cfg, tmp_path, overwrite=True)

@@ -140,6 +140,31 @@ def test_dataset_reads_s3_with_a_bounded_cache(s3, cfg, local_out, tmp_path):
     assert sample["frame_index"] == local[3]["frame_index"]
 
 
+def test_a_bucket_folder_of_the_older_layout_is_read_and_moved(s3, cfg, local_out, tmp_path):
+    """A folder uploaded with an older layout's ``_manifest.json`` at the top (no ``__priorkit__/``):
+    load_manifest, validate, inspect and the Dataset read it by the folder and by the manifest's URI; a
+    rerun skips every shard, writes ``__priorkit__/manifest.json`` and the card and deletes the old object."""
+    from priorkit.shards.summary import summarize
+    from priorkit.torch import PriorDataset
+
+    uri = "s3://priors/runs/legacy"
+    where = Location(uri)
+    for p in local_out.glob("*.parquet"):
+        where.upload(p, p.name)
+    where.upload(local_out / MANIFEST_NAME, "_manifest.json")
+    assert not any(k.startswith("runs/legacy/__priorkit__") for k in all_objects("priors"))
+    for arg in (uri, f"{uri}/_manifest.json"):
+        assert len(load_manifest(arg).shards) == 4
+        assert validate_dir(arg).ok
+        assert summarize(arg)["frames"] == 160
+        assert len(PriorDataset(arg, shard_cache_dir=tmp_path / "cache")) == 160
+    report = extract(cfg, uri)
+    assert report.written == [] and len(report.skipped) == 4
+    keys = {k[len("runs/legacy/"):] for k in all_objects("priors") if k.startswith("runs/legacy/")}
+    assert "_manifest.json" not in keys and {MANIFEST_NAME, CARD_NAME} <= keys
+    assert validate_dir(f"{uri}/{MANIFEST_NAME}").ok and len(load_manifest(f"{uri}/{MANIFEST_NAME}").shards) == 4
+
+
 def test_the_lock_object_excludes_a_second_run(s3, cfg):
     uri = "s3://priors/runs/locked"
     first = OutputLock(uri, "extract").acquire()
@@ -281,16 +306,16 @@ def test_tile_cache_on_s3_filled_by_one_fetch_read_by_another_machine(s3, tmp_pa
 
 
 def test_both_formats_keep_the_folder_a_parquet_dataset(cfg, local_out, tmp_path):
-    """Beside Parquet, MCAP shards go under _mcap/: every other top-level name starts with _ or ., so
-    pyarrow reads the folder as one dataset; an MCAP-only output keeps them at the top."""
+    """Beside Parquet, MCAP shards go under __mcap__/: every other top-level name is a folder starting with
+    __ or a hidden file, so pyarrow reads the folder as one dataset; an MCAP-only output keeps them at the top."""
     import pyarrow.dataset as ds
 
     both = cfg.replace(output=dataclasses.replace(cfg.output, format=("parquet", "mcap")))
     out = tmp_path / "both"
     assert extract(both, out).ok
     top = sorted(p.name for p in out.iterdir())
-    assert all(n.endswith(".parquet") or n[0] in "_." for n in top), top
-    assert sorted(p.name for p in (out / "_mcap").iterdir()) == sorted(p.name.replace(".parquet", ".mcap") for p in local_out.glob("*.parquet"))
+    assert all(n.endswith(".parquet") or n in ("__priorkit__", "__mcap__") or n.startswith(".") for n in top), top
+    assert sorted(p.name for p in (out / "__mcap__").iterdir()) == sorted(p.name.replace(".parquet", ".mcap") for p in local_out.glob("*.parquet"))
     assert ds.dataset(out).count_rows() == 160
     assert validate_dir(out).ok
     from priorkit.shards.summary import summarize
@@ -301,7 +326,7 @@ def test_both_formats_keep_the_folder_a_parquet_dataset(cfg, local_out, tmp_path
     assert PriorDataset(out, format="mcap")[17]["frame_index"] == PriorDataset(out)[17]["frame_index"]
     mcap_only = cfg.replace(output=dataclasses.replace(cfg.output, format=("mcap",)))
     assert extract(mcap_only, tmp_path / "mcap").ok
-    assert len(list((tmp_path / "mcap").glob("*.mcap"))) == 4 and not (tmp_path / "mcap" / "_mcap").exists()
+    assert len(list((tmp_path / "mcap").glob("*.mcap"))) == 4 and not (tmp_path / "mcap" / "__mcap__").exists()
 
 
 def test_cli_on_s3_and_credentials_in_a_uri_are_never_shown(s3, cfg):
@@ -312,7 +337,7 @@ def test_cli_on_s3_and_credentials_in_a_uri_are_never_shown(s3, cfg):
     runner = CliRunner()
     result = runner.invoke(app, ["extract", str(DEMO), "--out", "s3://priors/cli", "-q", "--json"])
     assert result.exit_code == 0, result.output
-    assert json.loads(result.stdout)["manifest"] == "s3://priors/cli/_manifest.json"
+    assert json.loads(result.stdout)["manifest"] == "s3://priors/cli/__priorkit__/manifest.json"
     assert runner.invoke(app, ["validate", "s3://priors/cli"]).exit_code == 0
     inspected = runner.invoke(app, ["inspect", "s3://priors/cli", "--json"])
     assert inspected.exit_code == 0 and json.loads(inspected.stdout)["frames"] == 160

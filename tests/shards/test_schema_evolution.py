@@ -84,7 +84,7 @@ def test_newer_major_is_refused_with_a_clear_error(synthetic_dir: Path, tmp_path
             read_mcap_layout(path)
     report = validate_dir(out)
     kinds = {(Path(p.path).name, p.kind) for p in report.problems}
-    assert (MANIFEST_NAME, "schema") in kinds and ("log-b-00000.mcap", "schema") in kinds
+    assert (Path(MANIFEST_NAME).name, "schema") in kinds and ("log-b-00000.mcap", "schema") in kinds
     assert ("log-a-00000.parquet", "schema") in kinds
 
 

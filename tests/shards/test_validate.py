@@ -89,6 +89,7 @@ def test_no_manifest_or_no_folder(tmp_path: Path) -> None:
     report = validate_dir(tmp_path / "empty")
     assert [p.kind for p in report.problems] == ["manifest"]
     assert "priorkit extract" in report.problems[0].message
+    (tmp_path / "empty" / MANIFEST_NAME).parent.mkdir()
     (tmp_path / "empty" / MANIFEST_NAME).write_text("{not json")
     assert [p.kind for p in validate_dir(tmp_path / "empty").problems] == ["manifest"]
 
