@@ -47,7 +47,7 @@ META_DIR = "__priorkit__"
 #: The manifest, relative to the output folder.
 MANIFEST_NAME = f"{META_DIR}/manifest.json"
 #: Where older versions kept the manifest (at the top of the folder), newest first: ``_manifest.json``
-#: (0.2 before this layout), ``manifest.json`` (0.1). Still read where the new one is absent; the next
+#: (this release before ``__priorkit__/``), ``manifest.json`` (0.1). Still read where the new one is absent; the next
 #: save writes :data:`MANIFEST_NAME` and removes them.
 PREVIOUS_MANIFEST_NAMES = ("_manifest.json", "manifest.json")
 #: The 0.1 name (one of :data:`PREVIOUS_MANIFEST_NAMES`).
