@@ -230,7 +230,8 @@ def test_the_documented_decoder_reads_every_channel(demo_dir: Path) -> None:
     table, md = read_parquet_shard(demo_dir / entry.name)
     path = demo_dir.parent / "doc.mcap"
     write_mcap_shard(table, md, path)
-    code = code.replace('"out/demo/SHARD.mcap"', repr(str(path)))
+    code = code.replace('"out/demo/__mcap__/SHARD.mcap"', repr(str(path)))
+    assert repr(str(path)) in code
     scope: dict = {}
     exec(compile(code, "docs/mcap.md", "exec"), scope)
     shard = scope["shard"]
