@@ -271,7 +271,7 @@ def test_two_logs_with_one_id_are_refused_not_mixed(tmp_path):
 def test_overwrite_repairs_a_corrupt_manifest(tmp_path):
     cfg = load_config(DEMO)
     extract(cfg, tmp_path)
-    (tmp_path / "_manifest.json").write_text("{ not json")
+    (tmp_path / MANIFEST_NAME).write_text("{ not json")
     with pytest.raises(PriorkitError, match="corrupt"):
         extract(cfg, tmp_path)
     report = extract(cfg, tmp_path, overwrite=True)
