@@ -93,7 +93,7 @@ def render_card(out_dir: "str | Path | Location") -> str:
     """
     from priorkit.shards.summary import summarize
 
-    s = summarize(out_dir)
+    s = summarize(out_dir, classes=False)
     attribution = list(s.get("attribution") or [])
     licences = licence_ids(attribution)
     logs = list(s["logs"])
@@ -117,7 +117,9 @@ def render_card(out_dir: "str | Path | Location") -> str:
         f"# {pretty}",
         "",
         "Ego-centric map priors (SD vector from OpenStreetMap, HD vector from the dataset's map, satellite tiles,",
-        "SD raster) and map ground truth in a 60 m x 30 m window around the ego, one row per frame, with the",
+        "SD raster) and map ground truth in a "
+        + (f"{s['window']['length_m']:g} m x {s['window']['width_m']:g} m" if s.get("window") else "bird's-eye")
+        + " window around the ego, one row per frame, with the",
         "ego state planners use. Written by priorkit; every prior may be absent in a frame, with its reason.",
         "",
         "| | |",

@@ -58,7 +58,8 @@ def read_parquet_shard(
         pf = pq.ParquetFile(path, page_checksum_verification=True)
         md = read_metadata(pf.schema_arrow, where)
         if columns is not None and missing_ok:
-            columns = [c for c in columns if c in pf.schema_arrow.names]
+            names = set(pf.schema_arrow.names)
+            columns = [c for c in columns if c in names]
         table = pf.read(columns=columns)
     except (pa.ArrowInvalid, OSError) as exc:
         raise ShardError(f"shard {where} cannot be read ({exc}); run `priorkit validate` on its folder") from None

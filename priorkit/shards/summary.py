@@ -71,11 +71,12 @@ def _class_counts(column: pa.ChunkedArray) -> dict[int, int]:
     return {k: int(v) for k, v in enumerate(np.bincount(flat)) if v}
 
 
-def summarize(out_dir: str | Path) -> dict[str, Any]:
+def summarize(out_dir: str | Path, classes: bool = True) -> dict[str, Any]:
     """Frames, logs, presence per prior with absence reasons, polylines per class, window, CRS, versions.
 
     Reads the Parquet shards listed in the manifest (only the small columns). ``out_dir`` may also be its
-    manifest file.
+    manifest file. ``classes=False`` leaves out the polylines per class (``{}``; the class columns are the
+    costly part, and the dataset card needs none of them).
     """
     out_dir = _folder(out_dir)
     manifest = _manifest(out_dir)
@@ -91,7 +92,8 @@ def summarize(out_dir: str | Path) -> dict[str, Any]:
     ego: Counter[str] = Counter()  # the ego state (schema 1.1): present, or absent with the reason
     zero_sd = 0
     for path in shards:
-        table, md = _read_shard(out_dir, path, columns=_SUMMARY_COLUMNS + ["ego_absent_reason"], missing_ok=True)
+        columns = _SUMMARY_COLUMNS if classes else [c for c in _SUMMARY_COLUMNS if not c.endswith("_class")]
+        table, md = _read_shard(out_dir, path, columns=columns + ["ego_absent_reason"], missing_ok=True)
         metadata = metadata or md
         if "ego_absent_reason" in table.column_names:
             ego.update("present" if r is None else f"absent: {r}" for r in table.column("ego_absent_reason").to_pylist())
@@ -108,6 +110,8 @@ def summarize(out_dir: str | Path) -> dict[str, Any]:
             why = pc.struct_field(reasons, p).to_pylist()
             for f, r in zip(flags, why):
                 presence[p]["present" if f else f"absent: {r}"] += 1
+        if not classes:
+            continue
         sd_classes.update(_class_counts(table.column("sd_class")))
         sd_present = np.asarray(pc.struct_field(present, "sd").to_pylist(), dtype=bool)
         sd_counts = pc.list_value_length(table.column("sd_class")).to_numpy(zero_copy_only=False)
