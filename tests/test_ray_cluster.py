@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from priorkit import extract, load_config
-from priorkit.shards.manifest import MANIFEST_NAME, load_manifest
+from priorkit.shards.manifest import load_manifest
 from priorkit.shards.validate import validate_dir
 from priorkit.storage import Location
 
@@ -82,7 +82,7 @@ def test_two_nodes_write_the_local_executors_bytes_and_survive_a_lost_node(setup
     where = Location("s3://cluster/fault")
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:  # the first shard recorded: the run is under way on both nodes
-        if where.is_file(MANIFEST_NAME) and load_manifest("s3://cluster/fault").shards:
+        if _shards_written(where):
             break
         time.sleep(0.05)
     raylet = second.all_processes["raylet"][0].process.pid
@@ -93,7 +93,7 @@ def test_two_nodes_write_the_local_executors_bytes_and_survive_a_lost_node(setup
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
         time.sleep(0.02)
-    listed_before = len(load_manifest("s3://cluster/fault").shards)
+    listed_before = _shards_written(where)
     assert killed, "no shard task was seen running on the second node"
     thread.join(timeout=120)
     assert not thread.is_alive()
@@ -105,6 +105,11 @@ def test_two_nodes_write_the_local_executors_bytes_and_survive_a_lost_node(setup
     assert sum(e.frames for e in manifest.shards.values()) == 160
     _same_bytes("fault/", local)
     assert validate_dir("s3://cluster/fault").ok
+
+
+def _shards_written(where: Location) -> int:
+    """Shard objects written so far (the manifest is only a checkpoint, at most every 2 s)."""
+    return sum(1 for name in where.list_files() if name.endswith(".parquet"))
 
 
 def _children(pid: int) -> list[int]:
@@ -142,10 +147,10 @@ def _extract_while(cfg, uri: str, cluster, action) -> tuple[object, int]:
     where = Location(uri)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        if where.is_file(MANIFEST_NAME) and load_manifest(uri).shards:
+        if _shards_written(where):
             break
         time.sleep(0.05)
-    listed = len(load_manifest(uri).shards)
+    listed = _shards_written(where)
     action()
     thread.join(timeout=120)
     assert not thread.is_alive()
