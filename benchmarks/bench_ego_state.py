@@ -18,9 +18,7 @@ Not a timed test; the machine may be shared (say so with the figures).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import shutil
 import statistics
 import sys
 import tempfile
@@ -28,6 +26,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "data"))
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
@@ -37,27 +36,6 @@ def _time(fn, repeat: int) -> float:
         fn()
     return (time.perf_counter() - t0) / repeat
 
-
-def _as_v1_0(src: Path, dst: Path) -> None:
-    import pyarrow.parquet as pq
-
-    from priorkit.shards.files import sha256_of_file
-    from priorkit.shards.manifest import MANIFEST_NAME
-    from priorkit.shards.parquet import write_parquet_shard
-    from priorkit.shards.schema import METADATA_KEY, arrow_schema
-
-    shutil.copytree(src, dst)
-    manifest = json.loads((dst / MANIFEST_NAME).read_text())
-    manifest["schema_version"] = "1.0"
-    for entry in manifest["shards"]:
-        path = dst / entry["name"]
-        table = pq.read_table(path)
-        md = json.loads(table.schema.metadata[METADATA_KEY])
-        md["schema"]["version"] = "1.0"
-        old = arrow_schema(int(md["window"]["points_per_polyline"]), md, version="1.0")
-        write_parquet_shard(table.select(old.names).cast(old), path)
-        entry["sha256"], entry["bytes"] = sha256_of_file(path), path.stat().st_size
-    (dst / MANIFEST_NAME).write_text(json.dumps(manifest))
 
 
 def main() -> None:
@@ -78,6 +56,7 @@ def main() -> None:
     from priorkit.pipeline.extractor import LogExtractor
     from priorkit.pipeline.frames import read_log_frames
     from priorkit.torch import PriorDataset
+    from ego_fixtures import as_v1_0
 
     config = priorkit.load_config(ROOT / "examples" / "pittsburgh" / "demo.toml")
     frames = read_log_frames(config, config.frames.logs[0])[0]
@@ -96,7 +75,7 @@ def main() -> None:
         new = Path(tmp) / "v11"
         priorkit.extract(config, new)
         old = Path(tmp) / "v10"
-        _as_v1_0(new, old)
+        as_v1_0(new, old)
 
         def read_all(root: Path) -> None:
             ds = PriorDataset(root, decode_images=False, cache_row_groups=1)

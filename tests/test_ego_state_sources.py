@@ -4,7 +4,7 @@ scenes (with their sample tokens), and lane frames (null, with the reason)."""
 
 from __future__ import annotations
 
-import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +17,9 @@ import priorkit
 from priorkit.shards.validate import validate_dir
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "data"))
+from ego_fixtures import make_nuscenes_module  # noqa: E402
+
 LOG = ROOT / "examples" / "pittsburgh" / "data" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 
 
@@ -96,23 +99,16 @@ def test_av2_velocity_and_yaw_rate_against_the_raw_poses(av2_rows: list[dict]) -
         assert row["sample_token"] is None and row["ego_absent_reason"] is None
 
 
-def _mk_nuscenes():
-    spec = importlib.util.spec_from_file_location("make_nuscenes", ROOT / "tests/data/nuscenes/make_nuscenes.py")
-    mk = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mk)
-    return mk
-
-
 @pytest.fixture(scope="module")
 def nuscenes_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    mk = _mk_nuscenes()
+    mk = make_nuscenes_module()
     tmp = tmp_path_factory.mktemp("ego-nuscenes")
     dataroot = mk.make_nuscenes(tmp / "nuscenes")
     return _extract(tmp, f'source = "nuscenes"\nlogs = ["{dataroot}"]\nnuscenes_version = "v1.0-mini"')
 
 
 def test_nuscenes_ego_state_and_sample_tokens(nuscenes_out: Path) -> None:
-    mk = _mk_nuscenes()
+    mk = make_nuscenes_module()
     rows = _rows(nuscenes_out)
     assert len(rows) == 2 * mk.KEYFRAMES
     for row in rows:
@@ -206,7 +202,7 @@ def test_gps_log_future_from_every_fix_against_pyproj(tmp_path: Path) -> None:
 def test_nuscenes_at_a_rate_gives_tokens_to_key_frames_only(tmp_path: Path) -> None:
     from priorkit.sources.nuscenes import read_nuscenes_scenes
 
-    mk = _mk_nuscenes()
+    mk = make_nuscenes_module()
     east = read_nuscenes_scenes(mk.make_nuscenes(tmp_path / "nuscenes"), "v1.0-mini", rate_hz=10.0)[0]
     key = [tok is not None for tok in east.sample_token]
     # key frames every 0.5 s: every fifth 10 Hz frame

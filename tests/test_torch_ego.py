@@ -4,10 +4,10 @@ as the shard columns), PriorStore.get_token on the synthetic nuScenes shards, an
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pickle
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,25 +20,20 @@ from priorkit.errors import MissingSampleError
 from priorkit.shards.files import sha256_of_file
 from priorkit.shards.manifest import MANIFEST_NAME
 from priorkit.shards.parquet import write_parquet_shard
-from priorkit.shards.schema import METADATA_KEY, NO_EGO_IN_V1_0, arrow_schema
+from priorkit.shards.schema import NO_EGO_IN_V1_0
 from priorkit.shards.validate import validate_dir
 from priorkit.torch import PriorDataset, PriorStore, collate_priors
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "data"))
+from ego_fixtures import as_v1_0, make_nuscenes_module  # noqa: E402
 EGO_KEYS = ("ego_future", "ego_future_valid", "ego_velocity", "ego_acceleration", "ego_yaw_rate", "command")
-
-
-def _mk_nuscenes():
-    spec = importlib.util.spec_from_file_location("make_nuscenes", ROOT / "tests/data/nuscenes/make_nuscenes.py")
-    mk = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mk)
-    return mk
 
 
 @pytest.fixture(scope="module")
 def nuscenes_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp = tmp_path_factory.mktemp("torch-nuscenes")
-    dataroot = _mk_nuscenes().make_nuscenes(tmp / "nuscenes")
+    dataroot = make_nuscenes_module().make_nuscenes(tmp / "nuscenes")
     cfg = tmp / "run.toml"
     cfg.write_text(f'[frames]\nsource = "nuscenes"\nlogs = ["{dataroot}"]\nnuscenes_version = "v1.0-mini"\n[hd]\n')
     report = priorkit.extract(priorkit.load_config(cfg), tmp / "out")
@@ -70,7 +65,7 @@ def test_item_and_batch_carry_the_ego_state_under_the_column_names(nuscenes_out:
 
 def test_get_token_returns_the_key_frame(nuscenes_out: Path) -> None:
     store = PriorStore(nuscenes_out, priors=("hd",))
-    assert len(store.sample_tokens) == 2 * _mk_nuscenes().KEYFRAMES
+    assert len(store.sample_tokens) == 2 * make_nuscenes_module().KEYFRAMES
     sample = store.get_token("sample-1-007")
     assert sample["log_id"] == "scene-0103" and sample["frame_index"] == 7
     assert sample["sample_token"] == "sample-1-007"
@@ -95,26 +90,8 @@ def test_a_store_without_tokens_says_why(tmp_path: Path) -> None:
         store.get_token("abc")
 
 
-def _as_v1_0(src: Path, dst: Path) -> Path:
-    """A copy of an output folder rewritten as priorkit 0.1 wrote it: schema v1.0 columns and version."""
-    shutil.copytree(src, dst)
-    manifest = json.loads((dst / MANIFEST_NAME).read_text())
-    manifest["schema_version"] = "1.0"
-    for entry in manifest["shards"]:
-        path = dst / entry["name"]
-        table = pq.read_table(path)
-        md = json.loads(table.schema.metadata[METADATA_KEY])
-        md["schema"]["version"] = "1.0"
-        old = arrow_schema(int(md["window"]["points_per_polyline"]), md, version="1.0")
-        table = table.select(old.names).cast(old)
-        write_parquet_shard(table, path)
-        entry["sha256"], entry["bytes"] = sha256_of_file(path), path.stat().st_size
-    (dst / MANIFEST_NAME).write_text(json.dumps(manifest))
-    return dst
-
-
 def test_v1_0_shards_read_with_the_ego_state_absent(nuscenes_out: Path, tmp_path: Path) -> None:
-    old = _as_v1_0(nuscenes_out, tmp_path / "v10")
+    old = as_v1_0(nuscenes_out, tmp_path / "v10")
     assert "ego_future" not in pq.read_schema(sorted(old.glob("*.parquet"))[0]).names
     report = validate_dir(old)
     assert report.ok, report.lines()
