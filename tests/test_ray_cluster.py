@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from s3server import all_objects, make_bucket, s3_server  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
+FRAMES, SHARDS = 639, 32  # 15.94 s of poses at 40 Hz, 20 frames a shard
 pytestmark = pytest.mark.slow
 
 
@@ -34,9 +35,11 @@ def setup(tmp_path_factory):
     from ray.cluster_utils import Cluster
 
     cfg = load_config(ROOT / "examples/pittsburgh/demo.toml")
-    cfg = cfg.replace(output=dataclasses.replace(cfg.output, frames_per_shard=20))
+    # 40 Hz of the log's 200 Hz poses: 32 shards, a run long enough to strike in the middle of.
+    cfg = cfg.replace(frames=dataclasses.replace(cfg.frames, rate_hz=40.0),
+                      output=dataclasses.replace(cfg.output, frames_per_shard=20))
     local = tmp_path_factory.mktemp("local") / "demo"
-    assert extract(cfg, local, workers=2).ok
+    assert extract(cfg, local, workers=2).frames_written == FRAMES
     with s3_server():
         make_bucket("cluster")
         cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
@@ -67,7 +70,7 @@ def test_two_nodes_write_the_local_executors_bytes_and_survive_a_lost_node(setup
     assert ray.get_runtime_context().get_node_id() != second.unique_id
 
     report = extract(cfg, "s3://cluster/run", executor="ray", workers=2, ray_address=cluster.address)
-    assert report.ok and report.frames_written == 160 and len(report.written) == 8
+    assert report.ok and report.frames_written == FRAMES and len(report.written) == SHARDS
     _same_bytes("run/", local)
     assert validate_dir("s3://cluster/run").ok
 
@@ -80,11 +83,7 @@ def test_two_nodes_write_the_local_executors_bytes_and_survive_a_lost_node(setup
     thread = threading.Thread(target=run)
     thread.start()
     where = Location("s3://cluster/fault")
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # the first shard recorded: the run is under way on both nodes
-        if _shards_written(where):
-            break
-        time.sleep(0.05)
+    deadline = time.monotonic() + 60  # watch the second node from the start: a shard task running there
     raylet = second.all_processes["raylet"][0].process.pid
     killed = []
     while time.monotonic() < deadline and not killed:
@@ -98,11 +97,11 @@ def test_two_nodes_write_the_local_executors_bytes_and_survive_a_lost_node(setup
     thread.join(timeout=120)
     assert not thread.is_alive()
     fault = done["report"]
-    assert listed_before < 8, "the node was killed after the run had finished: nothing was tested"
+    assert listed_before < SHARDS, "the node was killed after the run had finished: nothing was tested"
     assert fault.ok and fault.failures == [], fault.failures
     manifest = load_manifest("s3://cluster/fault")
     assert sorted(manifest.shards) == sorted(p.name for p in local.glob("*.parquet"))
-    assert sum(e.frames for e in manifest.shards.values()) == 160
+    assert sum(e.frames for e in manifest.shards.values()) == FRAMES
     _same_bytes("fault/", local)
     assert validate_dir("s3://cluster/fault").ok
 
@@ -135,8 +134,8 @@ def _cmdline(pid: int) -> str:
 
 
 def _extract_while(cfg, uri: str, cluster, action) -> tuple[object, int]:
-    """Run a Ray extract into ``uri`` in a thread; once it has recorded its first shard, call ``action()``.
-    Returns the report and how many shards the manifest listed when ``action`` ran."""
+    """Run a Ray extract into ``uri`` in a thread and call ``action()`` at once (it waits for its moment).
+    Returns the report and how many shard objects were written when ``action`` returned."""
     done: dict[str, object] = {}
 
     def run() -> None:
@@ -145,13 +144,8 @@ def _extract_while(cfg, uri: str, cluster, action) -> tuple[object, int]:
     thread = threading.Thread(target=run)
     thread.start()
     where = Location(uri)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if _shards_written(where):
-            break
-        time.sleep(0.05)
+    action()  # it watches for its moment itself (a shard task running where it strikes)
     listed = _shards_written(where)
-    action()
     thread.join(timeout=120)
     assert not thread.is_alive()
     return done["report"], listed
@@ -177,7 +171,7 @@ def test_a_run_survives_losing_the_second_node(setup):
         cluster.remove_node(node, allow_graceful=False)
 
     report, listed = _extract_while(cfg, "s3://cluster/node", cluster, kill_node)
-    assert listed < 8, "the node was killed after the run had finished: nothing was tested"
+    assert listed < SHARDS, "the node was killed after the run had finished: nothing was tested"
     assert busy_before, "no shard task was running on the node when it was killed"
     assert report.ok and report.failures == [], report.failures
     manifest = load_manifest("s3://cluster/node")
