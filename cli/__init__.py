@@ -534,6 +534,8 @@ def inspect(out_dir: uri = OUT_DIR, as_json: bool = _json_option("the summary as
         if s[key]:
             out.print(f"{title}: {_counts(s[key])}")
     out.print(f"SD present with no road in the window: {_n(s['sd_frames_with_no_road'])} frame(s)")
+    if s.get("ego_state"):  # schema 1.1: ego future, velocity, acceleration, yaw rate, command
+        out.print(f"ego state: {_counts(s['ego_state'])}")
     splits = {("no split" if k == "none" else k): v for k, v in s["splits"].items()}
     out.print(f"splits: {_counts(splits)}; frame sources: {_counts(s['frame_sources'])}")
     if s["window"]:

@@ -291,6 +291,7 @@ def test_extract_inspect_render_plan(demo_out, tmp_path):
     assert "160 frames of 1 log(s) in 2 shard(s) (parquet)" in text.stdout
     assert "splits: no split 160; frame sources: log 160" in text.stdout
     assert "SD polylines per class: primary 2,080, residential 695" in text.stdout
+    assert "ego state: present 160" in text.stdout
     assert re.search(r"satellite\s*│\s*0\s*│\s*160\s*│\s*not configured \(160\)", text.stdout)
     for dict_or_json in ("{", "}", "'", '"'):
         assert dict_or_json not in text.stdout, dict_or_json
