@@ -3,7 +3,6 @@ masks, DataLoader workers, the iterable split, corrupt shards, schema versions, 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pickle
 import subprocess
@@ -23,21 +22,12 @@ from priorkit.shards.manifest import MANIFEST_NAME  # noqa: E402
 from priorkit.shards.parquet import read_parquet_shard, write_parquet_shard  # noqa: E402
 from priorkit.shards.schema import METADATA_KEY  # noqa: E402
 from priorkit.torch import PriorDataset, PriorIterableDataset, SourceDropout, collate_priors  # noqa: E402
+from shardgen import load_shardgen
 
 
-def _load_shardgen():
-    """tests/shards/conftest.py's plain helpers (a conftest is not importable by name)."""
-    name = "priorkit_tests_shardgen"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).parent / "shards" / "conftest.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
 
 
-gen = _load_shardgen()
+gen = load_shardgen()
 PRIORS = ("hd", "sd", "satellite", "sd_raster")
 
 

@@ -4,10 +4,8 @@ bound, collation and the model, DataLoader workers under fork and spawn."""
 
 from __future__ import annotations
 
-import importlib.util
 import multiprocessing as mp
 import pickle
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,20 +18,12 @@ import priorkit
 from priorkit.errors import MissingSampleError, PriorkitError, ShardError
 from priorkit.torch import PriorDataset, PriorStore, collate_priors
 from priorkit.torch import dataset as dataset_module
+from shardgen import load_shardgen
 
 PRIORS = ("hd", "sd", "satellite", "sd_raster")
 DEMO = Path(__file__).resolve().parents[1] / "examples" / "pittsburgh" / "demo.toml"
 
 
-def _load_shardgen():
-    name = "priorkit_tests_shardgen"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).parent / "shards" / "conftest.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +36,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    gen = _load_shardgen()
+    gen = load_shardgen()
     out = tmp_path_factory.mktemp("store-synth") / "out"
     gen.write_shard_dir(
         out,
@@ -142,7 +132,7 @@ def test_the_index_reads_only_the_key_columns(demo: Path, monkeypatch: pytest.Mo
 
 
 def test_mcap_only_folder_is_refused(tmp_path: Path) -> None:
-    gen = _load_shardgen()
+    gen = load_shardgen()
     gen.write_shard_dir(tmp_path / "out", {"log-a": gen.make_records(10, seed=1, log_id="log-a")}, formats=("mcap",))
     with pytest.raises(ShardError, match="Parquet"):
         PriorStore(tmp_path / "out")
